@@ -1,0 +1,160 @@
+"""Command line: argument parsing only; the work is in runner, agents and llm."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+from .errors import MapGPTError
+
+METRIC_ORDER = ("n", "tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw", "cls", "steps",
+                "backtrack_ratio", "correction_rate", "parse_failures", "tokens_in_per_step",
+                "tokens_out_per_step", "seconds_per_step", "cached_prompt_share")
+
+
+def add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--dataset", default="demo", choices=["demo", "r2r", "reverie"])
+    p.add_argument("--split", default=None, help="split(s), comma-joined (default: demo for the demo dataset, else val_unseen)")
+    p.add_argument("--data-dir", type=Path, default=None, help="data directory (default: $MAPGPT_DATA, else the embedded demo)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mapgpt-local", description="MapGPT vision-and-language navigation with local models.")
+    sub = parser.add_subparsers(dest="command")
+
+    run = sub.add_parser("run", help="run an agent over episodes and score it")
+    add_data_args(run)
+    run.add_argument("--agent", default="mapgpt", choices=["mapgpt", "oracle", "shortest", "random"])
+    run.add_argument("--sample", type=int, default=None, help="N seeded-random episodes")
+    run.add_argument("--per-scene", type=int, default=None, help="K seeded-random instructions per scan")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--limit", type=int, default=None, help="the first N episodes after sampling")
+    run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
+    run.add_argument("--max-actions", type=int, default=15)
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    g = run.add_argument_group("MapGPT agent")
+    g.add_argument("--backend", default="llama-cpp", choices=["llama-cpp", "transformers", "scripted", "rule"])
+    g.add_argument("--model", default=None, help="registry name or path (default: the registry's default for the backend)")
+    g.add_argument("--script", type=Path, default=None, help="answers for --backend scripted (JSON list, or object of lists by episode id)")
+    g.add_argument("--system", default="two-stage", choices=["two-stage", "one-stage"])
+    g.add_argument("--prompts", type=Path, default=None, help="a folder of prompt templates (default: prompts/)")
+    g.add_argument("--grammars", type=Path, default=None, help="a folder of grammar templates (default: grammars/)")
+    g.add_argument("--captions", type=Path, default=None, help="captions JSON (default: <data>/captions.json when present)")
+    g.add_argument("--image-root", type=Path, default=None, help="images for the one-stage system (default: <data>/images)")
+    g.add_argument("--no-map", action="store_true", help="ablation: no trajectory, map or supplementary info")
+    g.add_argument("--no-planning", action="store_true", help="ablation: no adaptive planning")
+    g.add_argument("--map-format", default="topological", choices=["topological", "coordinates"])
+    g.add_argument("--global-actions", action="store_true", help="ghost places join the action space")
+    g.add_argument("--stop-after", type=int, default=3, help="no stop option before this step")
+    g.add_argument("--response-format", default="text", choices=["text", "json"])
+    g.add_argument("--no-grammar", action="store_true", help="unconstrained decoding (parse failures are counted)")
+    g.add_argument("--temperature", type=float, default=0.0)
+    g.add_argument("--max-tokens", type=int, default=256)
+    g.add_argument("--thought-chars", type=int, default=300)
+    g.add_argument("--planning-chars", type=int, default=300)
+    g.add_argument("--n-ctx", type=int, default=None, help="context size (default: the registry's)")
+    g.add_argument("--threads", type=int, default=None)
+    g.add_argument("--grammar-engine", default="llguidance", choices=["llguidance", "gbnf"], help="llama.cpp constraint engine")
+    g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
+    g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
+
+    score = sub.add_parser("score", help="score a standard R2R-format submission file")
+    add_data_args(score)
+    score.add_argument("submission", type=Path)
+    score.add_argument("--per-episode", type=Path, default=None, help="also write per-episode scores (JSONL)")
+
+    replay = sub.add_parser("replay", help="reprint a MapGPT episode step by step")
+    replay.add_argument("run_dir", type=Path)
+    replay.add_argument("instr_id", nargs="?", default=None, help="episode id (default: the first in the run)")
+    replay.add_argument("--full", action="store_true", help="print the whole prompt of each step")
+
+    models = sub.add_parser("models", help="list the model registry and what is available here")
+    models.add_argument("--registry", type=Path, default=None)
+    return parser
+
+
+def default_split(dataset: str, split: str | None) -> str:
+    return split or ("demo" if dataset == "demo" else "val_unseen")
+
+
+def print_metrics(metrics: dict, out=sys.stdout) -> None:
+    for key in METRIC_ORDER:
+        if key in metrics:
+            value = metrics[key]
+            print(f"  {key:<20} {value:.4g}" if isinstance(value, float) else f"  {key:<20} {value}", file=out)
+
+
+def cmd_run(args) -> int:
+    from .data import DataDir, default_data_dir, load_episodes, sample_episodes
+    from .factory import build_agent, run_config
+
+    data = DataDir(args.data_dir or default_data_dir())
+    split = default_split(args.dataset, args.split)
+    episodes = sample_episodes(load_episodes(data, args.dataset, split), sample=args.sample,
+                               per_scene=args.per_scene, seed=args.seed, limit=args.limit)
+    if not episodes:
+        raise MapGPTError("no episodes selected")
+    output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}-{time.strftime('%Y%m%d-%H%M%S')}"
+    agent, summarize = build_agent(args, data)
+    from .runner import run
+
+    print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); agent {agent.name}; output {output}", file=sys.stderr)
+    metrics = run(data, episodes, agent, output, config=run_config(args, data, split), max_actions=args.max_actions,
+                  progress=not args.quiet, summarize=summarize)
+    print(f"metrics ({output / 'metrics.json'}):")
+    print_metrics(metrics)
+    return 0
+
+
+def cmd_score(args) -> int:
+    from .data import DataDir, default_data_dir, load_episodes
+    from .runner import score_submission
+
+    data = DataDir(args.data_dir or default_data_dir())
+    episodes = load_episodes(data, args.dataset, default_split(args.dataset, args.split))
+    metrics, scores = score_submission(data, episodes, args.submission)
+    if args.per_episode:
+        args.per_episode.write_text("".join(json.dumps(s) + "\n" for s in scores))
+    print_metrics(metrics)
+    if metrics["missing"]:
+        print(f"  ({metrics['missing']} episodes of the split are not in the submission; scored the {metrics['n']} that are)")
+    print(json.dumps(metrics))
+    return 0
+
+
+def cmd_replay(args) -> int:
+    from .replay import replay
+
+    return replay(args.run_dir, args.instr_id, full=args.full)
+
+
+def cmd_models(args) -> int:
+    from .llm.registry import ModelRegistry
+
+    registry = ModelRegistry.load(args.registry)
+    for line in registry.describe():
+        print(line)
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    args = parser.parse_args(argv or ["run"])
+    if args.command is None:
+        args = parser.parse_args(["run", *argv])
+    try:
+        return {"run": cmd_run, "score": cmd_score, "replay": cmd_replay, "models": cmd_models}[args.command](args)
+    except MapGPTError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: finished episodes are kept in the run directory; rerun the same command to resume", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

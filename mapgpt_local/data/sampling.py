@@ -1,0 +1,41 @@
+"""Deterministic episode sampling."""
+
+from __future__ import annotations
+
+import random
+from collections import defaultdict
+
+from .episodes import Episode
+
+
+def sample_episodes(
+    episodes: list[Episode],
+    *,
+    sample: int | None = None,
+    per_scene: int | None = None,
+    seed: int = 0,
+    limit: int | None = None,
+) -> list[Episode]:
+    """Select episodes reproducibly.
+
+    ``per_scene=K`` keeps K seeded-random instructions from each scan (all of a
+    scan's when it has fewer); ``sample=N`` then keeps N seeded-random episodes;
+    ``limit=N`` finally keeps the first N. Output order follows the input order.
+    """
+    rng = random.Random(seed)
+    chosen = list(episodes)
+    if per_scene is not None:
+        by_scan: dict[str, list[Episode]] = defaultdict(list)
+        for ep in chosen:
+            by_scan[ep.scan].append(ep)
+        keep: set[str] = set()
+        for scan in sorted(by_scan):
+            group = by_scan[scan]
+            keep.update(ep.id for ep in rng.sample(group, min(per_scene, len(group))))
+        chosen = [ep for ep in chosen if ep.id in keep]
+    if sample is not None and sample < len(chosen):
+        keep = {ep.id for ep in rng.sample(chosen, sample)}
+        chosen = [ep for ep in chosen if ep.id in keep]
+    if limit is not None:
+        chosen = chosen[:limit]
+    return chosen

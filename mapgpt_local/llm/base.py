@@ -1,0 +1,56 @@
+"""The Backend interface: a completion under an optional answer constraint."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, runtime_checkable
+
+from ..decoding.constraint import AnswerConstraint
+
+
+@dataclass(frozen=True)
+class CompletionRequest:
+    """One model call.
+
+    ``images`` are ``(label, path)`` pairs in prompt order (one-stage system);
+    ``constraint`` is None for unconstrained decoding; ``hints`` carries
+    structured step facts (instruction, option texts) for non-LLM backends only.
+    """
+
+    system: str
+    user: str
+    constraint: AnswerConstraint | None
+    images: tuple[tuple[str, Path], ...] = ()
+    max_tokens: int = 256
+    temperature: float = 0.0
+    seed: int = 0
+    hints: dict = field(default_factory=dict, compare=False)
+
+
+@dataclass(frozen=True)
+class Completion:
+    """A model's answer with its accounting.
+
+    ``cached_tokens`` are prompt tokens served from a cache (KV reuse);
+    ``option_scores`` maps option letters to their probability at ``Action:``.
+    """
+
+    text: str
+    tokens_in: int
+    tokens_out: int
+    seconds: float
+    cached_tokens: int = 0
+    option_scores: dict[str, float] | None = None
+    stop_reason: str = "stop"
+
+
+@runtime_checkable
+class Backend(Protocol):
+    name: str
+    model: str
+    context_size: int
+
+    def count_tokens(self, text: str) -> int: ...
+
+    def complete(self, request: CompletionRequest) -> Completion: ...

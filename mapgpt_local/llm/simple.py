@@ -1,0 +1,112 @@
+"""Backends without a language model: scripted replies and a word-overlap rule.
+
+They let the MapGPT loop, the parser and the metrics run end to end in tests.
+Token counts here are whitespace-separated words.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from ..errors import MapGPTError
+from .base import Completion, CompletionRequest
+
+
+def count_words(text: str) -> int:
+    return len(text.split())
+
+
+@dataclass
+class ScriptedBackend:
+    """Replays given answers in order; a ``dict`` script keys answer lists by episode id.
+
+    Script file: a JSON list of answer strings, or ``{"<instr_id>": [answers]}``.
+    """
+
+    script: list[str] | dict[str, list[str]]
+    name: str = "scripted"
+    model: str = "script"
+    context_size: int = 1_000_000
+    _cursor: dict[str, int] = field(default_factory=dict, init=False)
+
+    @classmethod
+    def from_file(cls, path: str | Path) -> "ScriptedBackend":
+        p = Path(path)
+        if not p.is_file():
+            raise MapGPTError(f"script file {p} does not exist")
+        try:
+            script = json.loads(p.read_text())
+        except json.JSONDecodeError as exc:
+            raise MapGPTError(f"{p}: malformed JSON ({exc})") from None
+        if not isinstance(script, (list, dict)):
+            raise MapGPTError(f"{p}: expected a list of answers or an object of lists")
+        return cls(script, model=str(p))
+
+    def count_tokens(self, text: str) -> int:
+        return count_words(text)
+
+    def complete(self, request: CompletionRequest) -> Completion:
+        key = request.hints.get("episode_id", "") if isinstance(self.script, dict) else ""
+        answers = self.script.get(key) if isinstance(self.script, dict) else self.script
+        if answers is None:
+            raise MapGPTError(f"scripted backend: no answers for episode {key!r}")
+        i = self._cursor.get(key, 0)
+        if i >= len(answers):
+            raise MapGPTError(f"scripted backend: script for {key or 'the run'} ran out after {i} answers")
+        self._cursor[key] = i + 1
+        text = answers[i]
+        return Completion(text, count_words(request.system + " " + request.user), count_words(text), 0.0)
+
+
+_WORD = re.compile(r"[a-z]+")
+_STOPWORDS = frozenset(
+    "a an the and to of in on at by with into from then go walk turn left right up down around forward "
+    "place which is corresponding image also includes stop wait until you your there this that it near next".split()
+)
+
+
+def content_words(text: str) -> set[str]:
+    return {w.rstrip("s") for w in _WORD.findall(text.lower()) if w not in _STOPWORDS and len(w) > 2}
+
+
+@dataclass
+class RuleBackend:
+    """Chooses the unvisited option whose description shares most words with the instruction.
+
+    Stops (when stop is offered) once no unvisited option shares a word with it.
+    """
+
+    name: str = "rule"
+    model: str = "word-overlap"
+    context_size: int = 1_000_000
+
+    def count_tokens(self, text: str) -> int:
+        return count_words(text)
+
+    def complete(self, request: CompletionRequest) -> Completion:
+        started = time.perf_counter()
+        hints = request.hints
+        words = content_words(hints.get("instruction", ""))
+        visited = set(hints.get("visited_places", ()))
+        best, best_score, stop_label = None, 0.0, None
+        for opt in hints.get("options", ()):
+            if opt["kind"] == "stop":
+                stop_label = opt["label"]
+                continue
+            score = len(words & content_words(opt["text"])) - (2.0 if opt.get("place") in visited else 0.0)
+            if best is None or score > best_score:
+                best, best_score = opt, score
+        if best is None or (stop_label and best_score <= 0):
+            label, why = stop_label or "A", "no unexplored direction matches the instruction"
+        else:
+            label, why = best["label"], f"option {best['label']} shares {int(best_score)} words with the instruction"
+        planning = "Keep following the instruction toward the places it names." if request.constraint is None or request.constraint.planning else ""
+        text = f"Thought: {why}.\nDistance: unknown\n"
+        if planning:
+            text += f"New Planning: {planning}\n"
+        text += f"Action: {label}"
+        return Completion(text, count_words(request.system + " " + request.user), count_words(text), time.perf_counter() - started)

@@ -1,0 +1,136 @@
+"""Pure text builders for the MapGPT prompt: map, options, history, answer prompt parts."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from ..sim.env import Observation, Neighbour
+from ..sim.geometry import view_elevation, view_heading
+from .topo_map import TopologicalMap
+
+INITIAL_HISTORY = "The navigation has just begun, with no history."
+INITIAL_PLANNING = "Navigation has just started, with no planning yet."
+NO_SUPPLEMENTARY = "Nothing yet."
+
+
+@dataclass(frozen=True)
+class ActionOption:
+    """One lettered choice. ``kind`` is ``stop``, ``move`` (a neighbour) or ``global`` (a ghost place)."""
+
+    label: str
+    kind: str
+    text: str
+    place: int | None = None
+    viewpoint: str | None = None
+
+    def render(self) -> str:
+        return f"{self.label}. {self.text}"
+
+
+def option_letter(i: int) -> str:
+    return chr(ord("A") + i)
+
+
+def direction_concept(rel_heading: float, rel_elevation: float) -> str:
+    """One of MapGPT's six direction concepts.
+
+    As in the reference, ``rel_heading`` is the neighbour's view heading minus the
+    agent's heading, not normalised (so it lies in (-2pi, 2pi)), and elevation wins.
+    """
+    if rel_elevation > 0:
+        return "go up to"
+    if rel_elevation < 0:
+        return "go down to"
+    if rel_heading == 0:
+        return "go forward to"
+    if rel_heading < 0:
+        if rel_heading >= -math.pi / 2:
+            return "turn left to"
+        return "turn around to" if rel_heading > -3 * math.pi / 2 else "turn right to"
+    if rel_heading <= math.pi / 2:
+        return "turn right to"
+    return "turn around to" if rel_heading < 3 * math.pi / 2 else "turn left to"
+
+
+def neighbour_direction(agent_heading: float, neighbour: Neighbour) -> str:
+    """Direction toward a neighbour from the centre of its discretised view."""
+    return direction_concept(view_heading(neighbour.view_index) - agent_heading, view_elevation(neighbour.view_index))
+
+
+def place_reference(place: int, one_stage: bool, description: str) -> str:
+    return f"Place {place} which is corresponding to Image {place}" if one_stage else f"Place {place}: {description}"
+
+
+def build_action_options(
+    tmap: TopologicalMap,
+    observation: Observation,
+    *,
+    one_stage: bool,
+    stop_allowed: bool,
+    global_actions: bool = False,
+) -> list[ActionOption]:
+    """``A. stop`` (when allowed), then one option per neighbour, then ghost places if global."""
+    raw: list[tuple[str, str, int | None, str | None]] = []
+    if stop_allowed:
+        raw.append(("stop", "stop", None, None))
+    heading = observation.state.heading
+    for n in observation.neighbours:
+        pid = tmap.place_of[n.viewpoint]
+        text = f"{neighbour_direction(heading, n)} {place_reference(pid, one_stage, tmap.views[pid].text)}"
+        raw.append(("move", text, pid, n.viewpoint))
+    if global_actions:
+        for pid in tmap.ghost_places():
+            raw.append(("global", f"move back to {place_reference(pid, one_stage, tmap.views[pid].text)}", pid, tmap.viewpoints[pid]))
+    return [ActionOption(option_letter(i), kind, text, place, vp) for i, (kind, text, place, vp) in enumerate(raw)]
+
+
+def render_action_options(options: list[ActionOption]) -> str:
+    return "\n" + "\n".join(o.render() for o in options)
+
+
+def render_trajectory(tmap: TopologicalMap) -> str:
+    return "Place " + " ".join(str(p) for p in tmap.trajectory)
+
+
+def render_map(tmap: TopologicalMap) -> str:
+    """``Place i is connected with Places j, k`` per explored place, in first-visit order."""
+    return "".join(
+        f"\nPlace {p} is connected with Places {', '.join(str(q) for q in tmap.connections[p])}"
+        for p in tmap.explored()
+    )
+
+
+def render_coordinate_map(tmap: TopologicalMap) -> str:
+    """The ablation's map: estimated positions (metres from the start) instead of connectivity."""
+    return "".join(
+        f"\nPlace {p} is at ({x:.1f}, {y:.1f}, {z:.1f})"
+        for p, (x, y, z) in sorted(tmap.positions.items())
+    )
+
+
+def render_supplementary(tmap: TopologicalMap, one_stage: bool) -> str:
+    ghosts = tmap.ghost_places()
+    if not ghosts:
+        return NO_SUPPLEMENTARY
+    return "".join(f"\n{place_reference(p, one_stage, tmap.views[p].text)}" for p in ghosts)
+
+
+def render_history(actions: list[str], omit_oldest: int = 0) -> str:
+    """``step 0: <action>, step 1: <action>`` with each action's text minus its label;
+    ``omit_oldest`` leaves out the first entries (when shrinking to fit a context)."""
+    if not actions:
+        return INITIAL_HISTORY
+    kept = ", ".join(f"step {i}: {a}" for i, a in enumerate(actions) if i >= omit_oldest)
+    return f"(steps 0-{omit_oldest - 1} omitted), {kept}" if omit_oldest else kept
+
+
+def carry_planning(new_planning: str) -> str:
+    """Next step's Previous Planning, worded as the reference rewrites it."""
+    return new_planning.replace("new", "previous").replace("New", "Previous")
+
+
+def prompt_images(tmap: TopologicalMap, options: list[ActionOption]) -> list[tuple[int, object]]:
+    """One-stage: ``(place, image)`` for every image the prompt refers to, by Image id."""
+    places = sorted({o.place for o in options if o.place is not None} | set(tmap.ghost_places()))
+    return [(p, tmap.views[p].image) for p in places if tmap.views[p].image is not None]

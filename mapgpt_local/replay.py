@@ -1,0 +1,41 @@
+"""Reprint a finished MapGPT episode step by step from its run directory."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from .errors import MapGPTError
+from .runner import PREDS, episode_log_path, read_preds
+
+
+def replay(run_dir: Path, instr_id: str | None = None, *, full: bool = False, out=None) -> int:
+    import sys
+
+    out = out or sys.stdout
+    rows = read_preds(Path(run_dir) / PREDS)
+    if not rows:
+        raise MapGPTError(f"{run_dir}: no finished episodes ({PREDS} missing or empty)")
+    instr_id = instr_id or next(iter(rows))
+    if instr_id not in rows:
+        raise MapGPTError(f"{run_dir}: no episode {instr_id!r}; finished: {', '.join(list(rows)[:10])}")
+    path = episode_log_path(run_dir, instr_id)
+    if not path.is_file():
+        raise MapGPTError(f"{path} does not exist: the agent of this run keeps no per-step log (only MapGPT does)")
+    log = json.loads(path.read_text())
+    row = rows[instr_id]
+    print(f"episode {instr_id} (scan {log['scan']}), {len(log['steps'])} decisions", file=out)
+    if full:
+        print("--- system ---\n" + log["system"], file=out)
+    for s in log["steps"]:
+        print(f"\n=== step {s['step']} at {s['viewpoint']} ===", file=out)
+        head, sep, options = s["prompt"].partition("Action options")
+        print(s["prompt"] if full or not sep else sep + options, file=out)
+        print(f"--- answer ({s['tokens_in']} in / {s['tokens_out']} out, {s['seconds']:.2f} s) ---\n{s['raw']}", file=out)
+        if s["parse_error"]:
+            print(f"!!! parse failure: {s['parse_error']}", file=out)
+        a = s["action"]
+        print(f">>> {a['label']}: {a['text']}", file=out)
+    scores = row["scores"]
+    print(f"\nresult: sr {scores['sr']:.0f}, ne {scores['ne']:.2f} m, spl {scores['spl']:.2f}, steps {scores['steps']}", file=out)
+    return 0

@@ -1,0 +1,149 @@
+"""One scan's navigation graph, loaded from a MatterSim ``<scan>_connectivity.json``."""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import networkx as nx
+
+from ..errors import DataError
+
+
+@dataclass
+class NavGraph:
+    """Included viewpoints, their positions and the edges the agent may travel.
+
+    Shortest-path lengths and paths are computed per source on first use and
+    cached, so scoring a whole split touches each goal's Dijkstra tree once.
+    """
+
+    scan: str
+    graph: nx.Graph
+    positions: dict[str, tuple[float, float, float]]
+    _lengths: dict[str, dict[str, float]] = field(default_factory=dict, repr=False)
+    _paths: dict[str, dict[str, list[str]]] = field(default_factory=dict, repr=False)
+
+    def __contains__(self, viewpoint: str) -> bool:
+        return viewpoint in self.positions
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @property
+    def viewpoints(self) -> list[str]:
+        return list(self.positions)
+
+    def neighbours(self, viewpoint: str) -> list[str]:
+        self.require(viewpoint)
+        return list(self.graph.neighbors(viewpoint))
+
+    def has_edge(self, a: str, b: str) -> bool:
+        return self.graph.has_edge(a, b)
+
+    def edge_length(self, a: str, b: str) -> float:
+        if not self.graph.has_edge(a, b):
+            raise DataError(f"scan {self.scan}: no edge between {a} and {b}")
+        return self.graph.edges[a, b]["weight"]
+
+    def require(self, viewpoint: str) -> None:
+        if viewpoint not in self.positions:
+            raise DataError(f"scan {self.scan}: unknown viewpoint {viewpoint!r}")
+
+    def _tree(self, source: str) -> dict[str, float]:
+        if source not in self._lengths:
+            self.require(source)
+            lengths, paths = nx.single_source_dijkstra(self.graph, source, weight="weight")
+            self._lengths[source] = lengths
+            self._paths[source] = paths
+        return self._lengths[source]
+
+    def distance(self, a: str, b: str) -> float:
+        """Geodesic (shortest-path) distance in metres; inf when unreachable."""
+        self.require(b)
+        if b in self._lengths:  # the graph is undirected: reuse whichever tree exists
+            return self._lengths[b].get(a, math.inf)
+        return self._tree(a).get(b, math.inf)
+
+    def distances_from(self, source: str) -> dict[str, float]:
+        return self._tree(source)
+
+    def shortest_path(self, a: str, b: str) -> list[str]:
+        self._tree(a)
+        try:
+            return self._paths[a][b]
+        except KeyError:
+            self.require(b)
+            raise DataError(f"scan {self.scan}: {b} is unreachable from {a}") from None
+
+    def path_length(self, path: list[str]) -> float:
+        """Sum of edge lengths along consecutive viewpoints (repeats count 0)."""
+        return sum(self.edge_length(a, b) for a, b in zip(path, path[1:]) if a != b)
+
+    def path_length_geodesic(self, path: list[str]) -> float:
+        """Sum of geodesic distances between consecutive viewpoints, as the official
+        evaluation measures a trajectory (equal to ``path_length`` along edges)."""
+        return sum(self.distance(a, b) for a, b in zip(path, path[1:]) if a != b)
+
+
+def _translation(pose: list[float]) -> tuple[float, float, float]:
+    return (float(pose[3]), float(pose[7]), float(pose[11]))
+
+
+def parse_connectivity(scan: str, records: list[dict], source: str = "<memory>") -> NavGraph:
+    """Build a NavGraph from the records of a connectivity file."""
+    if not isinstance(records, list):
+        raise DataError(f"{source}: expected a list of viewpoint records")
+    positions: dict[str, tuple[float, float, float]] = {}
+    for i, rec in enumerate(records):
+        try:
+            if rec["included"]:
+                positions[rec["image_id"]] = _translation(rec["pose"])
+        except (KeyError, IndexError, TypeError) as exc:
+            raise DataError(f"{source}: record {i} is malformed ({exc!r})") from None
+    g = nx.Graph()
+    g.add_nodes_from(positions)
+    for i, rec in enumerate(records):
+        a = rec["image_id"]
+        if a not in positions:
+            continue
+        unobstructed = rec.get("unobstructed")
+        if not isinstance(unobstructed, list) or len(unobstructed) != len(records):
+            raise DataError(f"{source}: record {i} ({a}) has no 'unobstructed' list of length {len(records)}")
+        for j, ok in enumerate(unobstructed):
+            b = records[j]["image_id"]
+            if ok and b in positions and a != b:
+                g.add_edge(a, b, weight=math.dist(positions[a], positions[b]))
+    return NavGraph(scan=scan, graph=g, positions=positions)
+
+
+def load_connectivity(connectivity_dir: str | Path, scan: str) -> NavGraph:
+    path = Path(connectivity_dir) / f"{scan}_connectivity.json"
+    if not path.is_file():
+        raise DataError(f"unknown scan {scan!r}: {path} does not exist")
+    try:
+        records = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise DataError(f"{path}: malformed JSON ({exc})") from None
+    return parse_connectivity(scan, records, source=str(path))
+
+
+class GraphStore:
+    """Loads each scan's graph once, on first use, from a connectivity directory."""
+
+    def __init__(self, connectivity_dir: str | Path):
+        self.connectivity_dir = Path(connectivity_dir)
+        if not self.connectivity_dir.is_dir():
+            raise DataError(f"connectivity directory {self.connectivity_dir} does not exist")
+        self._graphs: dict[str, NavGraph] = {}
+
+    def __getitem__(self, scan: str) -> NavGraph:
+        if scan not in self._graphs:
+            self._graphs[scan] = load_connectivity(self.connectivity_dir, scan)
+        return self._graphs[scan]
+
+    def scans(self) -> list[str]:
+        suffix = "_connectivity.json"
+        return sorted(p.name[: -len(suffix)] for p in self.connectivity_dir.glob(f"*{suffix}"))
