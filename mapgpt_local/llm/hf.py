@@ -1,0 +1,196 @@
+"""transformers backend: causal LMs and image-text-to-text models by local path,
+constrained with outlines (regex / JSON schema), with KV prefix reuse."""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..decoding.constraint import render_json_schema, render_regex
+from ..errors import ModelError
+from .base import Completion, CompletionRequest
+from .layout import completion_text, messages
+from .registry import ModelSpec
+from .sampling import answer_finished, at_action_slot, option_probabilities, sample_token
+
+
+def _import_stack():
+    try:
+        import torch
+        import transformers
+    except ImportError:
+        raise ModelError("the transformers backend needs the [hf] extra: pip install -e '.[hf]'") from None
+    return torch, transformers
+
+
+def load_model(path: Path, gguf: bool, images: bool):
+    """(model, tokenizer, processor-or-None) from a folder, or a GGUF file via ``gguf_file=``."""
+    torch, transformers = _import_stack()
+    kwargs = {}
+    folder = path
+    if gguf:
+        folder, kwargs = path.parent, {"gguf_file": path.name}
+    if not folder.exists():
+        raise ModelError(f"model path {path} does not exist")
+    try:
+        if images:
+            processor = transformers.AutoProcessor.from_pretrained(folder, **kwargs)
+            model = transformers.AutoModelForImageTextToText.from_pretrained(folder, dtype=torch.float32, **kwargs)
+            tokenizer = processor.tokenizer
+        else:
+            processor = None
+            tokenizer = transformers.AutoTokenizer.from_pretrained(folder, **kwargs)
+            model = transformers.AutoModelForCausalLM.from_pretrained(folder, dtype=torch.float32, **kwargs)
+    except (OSError, ValueError) as exc:
+        raise ModelError(f"transformers could not load {path}: {exc}") from None
+    model.eval()
+    return model, tokenizer, processor
+
+
+@dataclass
+class TransformersBackend:
+    model_obj: object
+    tokenizer: object
+    processor: object | None
+    model: str
+    context_size: int
+    grammar_dir: Path | None = None
+    action_scores: bool = False
+    name: str = "transformers"
+    _outlines_backend: object = field(default=None, init=False, repr=False)
+    _indexes: dict = field(default_factory=dict, init=False, repr=False)
+    _held: list[int] = field(default_factory=list, init=False, repr=False)
+    _past: object = field(default=None, init=False, repr=False)
+
+    @classmethod
+    def from_spec(cls, spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False) -> "TransformersBackend":
+        path = spec.locate()
+        model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
+        ctx = n_ctx or spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
+        return cls(model, tokenizer, processor, spec.name, ctx, grammar_dir, action_scores)
+
+    # -- text and tokens --------------------------------------------------
+    def prompt_text(self, system: str, user: str, images=()) -> str:
+        template_owner = self.processor if self.processor is not None else self.tokenizer
+        if getattr(template_owner, "chat_template", None):
+            content = [{"type": "image"} for _ in images] + [{"type": "text", "text": user}] if self.processor else user
+            msgs = [{"role": "system", "content": system}, {"role": "user", "content": content}]
+            try:
+                return template_owner.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
+            except Exception:  # some templates reject a system role: fold it into the user turn
+                merged = system + "\n\n" + user
+                msgs = [{"role": "user", "content": [{"type": "image"} for _ in images] + [{"type": "text", "text": merged}] if self.processor else merged}]
+                return template_owner.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
+        return completion_text(system, user)
+
+    def count_tokens(self, text: str) -> int:
+        return len(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def _letter_token_ids(self, labels) -> dict[str, int]:
+        return {l: self.tokenizer(l, add_special_tokens=False)["input_ids"][0] for l in labels}
+
+    def _processor_for(self, request: CompletionRequest):
+        import outlines
+        from outlines.backends.outlines_core import OutlinesCoreBackend, OutlinesCoreLogitsProcessor
+        from outlines_core import Index
+
+        c = request.constraint
+        if self._outlines_backend is None:
+            wrapped = outlines.from_transformers(self.model_obj, self.processor or self.tokenizer)
+            self._outlines_backend = OutlinesCoreBackend(wrapped)
+        if c.response_format == "json":
+            from outlines_core.json_schema import build_regex_from_schema
+
+            regex = build_regex_from_schema(json.dumps(render_json_schema(c, self.grammar_dir)))
+        else:
+            regex = render_regex(c, self.grammar_dir)
+        if regex not in self._indexes:
+            self._indexes[regex] = Index(regex, self._outlines_backend.vocabulary)
+        return OutlinesCoreLogitsProcessor(self._indexes[regex], "torch")
+
+    # -- generation --------------------------------------------------------
+    def _inputs(self, request: CompletionRequest):
+        text = self.prompt_text(request.system, request.user, request.images)
+        if request.images:
+            if self.processor is None:
+                raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+            from PIL import Image
+
+            pics = [Image.open(p).convert("RGB") for _, p in request.images]
+            return self.processor(text=text, images=pics, return_tensors="pt")
+        return self.tokenizer(text, return_tensors="pt", add_special_tokens=not bool(getattr(self.tokenizer, "chat_template", None)))
+
+    def _prefill(self, inputs):
+        """First forward pass; text prompts reuse the held KV cache's common prefix."""
+        torch, _ = _import_stack()
+        ids = inputs["input_ids"][0].tolist()
+        if len(ids) + 1 > self.context_size:
+            raise ModelError(f"prompt of {len(ids)} tokens does not fit the context of {self.context_size}")
+        prefix = 0
+        if self._past is not None and "pixel_values" not in inputs:
+            for a, b in zip(self._held, ids[:-1]):
+                if a != b:
+                    break
+                prefix += 1
+            try:
+                self._past.crop(prefix)
+            except Exception:
+                prefix = 0
+        if prefix == 0:
+            self._past = None
+        extra = {k: v for k, v in inputs.items() if k not in ("input_ids", "attention_mask")}
+        with torch.no_grad():
+            out = self.model_obj(input_ids=inputs["input_ids"][:, prefix:], past_key_values=self._past,
+                                 use_cache=True, **extra)
+        self._past = out.past_key_values
+        self._held = ids
+        return out.logits[0, -1], prefix, len(ids)
+
+    def complete(self, request: CompletionRequest) -> Completion:
+        torch, _ = _import_stack()
+        started = time.perf_counter()
+        logits_t, cached, n_in = self._prefill(self._inputs(request))
+        processor = self._processor_for(request) if request.constraint is not None else None
+        labels = request.constraint.labels if request.constraint is not None else tuple(
+            o["label"] for o in request.hints.get("options", ()))
+        rng = np.random.default_rng(request.seed)
+        eos = set(np.atleast_1d(self.model_obj.generation_config.eos_token_id or self.tokenizer.eos_token_id or []).tolist())
+        out: list[int] = []
+        text, scores, stop_reason = "", None, "length"
+        ids = list(self._held)
+        for _ in range(request.max_tokens):
+            if self.action_scores and scores is None and labels and at_action_slot(text):
+                scores = option_probabilities(logits_t.float().numpy(), self._letter_token_ids(labels))
+            if processor is not None:
+                logits_t = processor(torch.tensor([ids]), logits_t.unsqueeze(0).clone())[0]
+            token = sample_token(logits_t.float().numpy(), request.temperature, rng)
+            if token in eos:
+                stop_reason = "stop"
+                break
+            out.append(token)
+            ids.append(token)
+            text = self.tokenizer.decode(out, skip_special_tokens=True)
+            if processor is None and answer_finished(text):
+                stop_reason = "stop"
+                break
+            with torch.no_grad():
+                step = self.model_obj(input_ids=torch.tensor([[token]]), past_key_values=self._past, use_cache=True)
+            self._past = step.past_key_values
+            self._held = list(ids)
+            logits_t = step.logits[0, -1]
+        return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason)
+
+
+def _is_multimodal(path: Path) -> bool:
+    config = (path if path.is_dir() else path.parent) / "config.json"
+    if not config.is_file():
+        return False
+    try:
+        data = json.loads(config.read_text())
+    except json.JSONDecodeError:
+        return False
+    return "vision_config" in data

@@ -1,0 +1,211 @@
+"""llama-cpp-python backend: GGUF models, llguidance or GBNF constraints, KV prefix reuse."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..decoding.constraint import render_gbnf, render_lark
+from ..errors import ModelError
+from .base import Completion, CompletionRequest
+from .layout import completion_text, messages
+from .registry import ModelSpec
+from .sampling import answer_finished, apply_bitmask, at_action_slot, option_probabilities, sample_token
+
+
+@contextlib.contextmanager
+def _quiet_stderr():
+    """llama.cpp writes its load log to fd 2 directly; hide it unless loading fails."""
+    fd = os.dup(2)
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(fd, 2)
+            os.close(fd)
+
+
+def check_gguf(path: Path) -> None:
+    if not path.is_file():
+        raise ModelError(f"model file {path} does not exist")
+    with open(path, "rb") as fh:
+        magic = fh.read(4)
+    if magic != b"GGUF":
+        raise ModelError(f"{path} is not a GGUF file (starts with {magic!r}); is it corrupt or a different format?")
+
+
+@dataclass
+class LlamaCppBackend:
+    """One loaded GGUF model.
+
+    The prompt's longest common prefix with what the context already holds is
+    not evaluated again (the task description is shared by every step), and the
+    count of those tokens is reported as ``cached_tokens``.
+    ``grammar_engine`` is ``llguidance`` (token masks computed by llguidance in
+    our own sampling loop) or ``gbnf`` (llama.cpp's built-in grammar sampler).
+    """
+
+    llm: object
+    model: str
+    context_size: int
+    grammar_engine: str = "llguidance"
+    grammar_dir: Path | None = None
+    action_scores: bool = False
+    chat_format: str = "auto"
+    seed: int = 0
+    name: str = "llama-cpp"
+    _lltokenizer: object = field(default=None, init=False, repr=False)
+    _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
+
+    @classmethod
+    def from_spec(cls, spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance",
+                  grammar_dir=None, action_scores=False, mmproj=None) -> "LlamaCppBackend":
+        try:
+            from llama_cpp import Llama
+        except ImportError:
+            raise ModelError("llama-cpp-python is not installed: pip install -e '.[llama]'") from None
+        path = spec.locate()
+        check_gguf(path)
+        if mmproj or spec.mmproj():
+            raise ModelError("multimodal GGUFs (--mmproj) are not supported by this backend yet; "
+                             "use --backend transformers for the one-stage system")
+        n_ctx = n_ctx or spec.context_size
+        try:
+            with _quiet_stderr():
+                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads, seed=seed, verbose=False)
+        except ValueError as exc:
+            raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
+        return cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed)
+
+    # -- text and tokens --------------------------------------------------
+    def prompt_text(self, system: str, user: str) -> str:
+        template = self.llm.metadata.get("tokenizer.chat_template") if self.chat_format == "auto" else None
+        if template:
+            from llama_cpp.llama_chat_format import Jinja2ChatFormatter
+
+            eos = self.llm.detokenize([self.llm.token_eos()]).decode(errors="ignore")
+            bos = self.llm.detokenize([self.llm.token_bos()]).decode(errors="ignore")
+            formatter = Jinja2ChatFormatter(template=template, eos_token=eos, bos_token=bos)
+            return formatter(messages=messages(system, user)).prompt
+        return completion_text(system, user)
+
+    def tokenize(self, text: str) -> list[int]:
+        return self.llm.tokenize(text.encode(), add_bos=True, special=True)
+
+    def count_tokens(self, text: str) -> int:
+        return len(self.llm.tokenize(text.encode(), add_bos=False, special=True))
+
+    def _logits(self) -> np.ndarray:
+        import llama_cpp
+
+        ptr = llama_cpp.llama_get_logits(self.llm.ctx)
+        return np.ctypeslib.as_array(ptr, shape=(self.llm.n_vocab(),)).copy()
+
+    def _letter_token_ids(self, labels) -> dict[str, int]:
+        out = {}
+        for label in labels:
+            if label not in self._letter_tokens:
+                ids = self.llm.tokenize(label.encode(), add_bos=False, special=False)
+                self._letter_tokens[label] = ids[0]
+            out[label] = self._letter_tokens[label]
+        return out
+
+    def _matcher(self, request: CompletionRequest):
+        import llama_cpp
+        import llguidance
+        import llguidance.llamacpp
+
+        if self._lltokenizer is None:
+            vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
+            self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(vocab)
+        matcher = llguidance.LLMatcher(self._lltokenizer, render_lark(request.constraint, self.grammar_dir))
+        if matcher.is_error():
+            raise ModelError(f"llguidance rejected the answer grammar: {matcher.get_error()}")
+        return matcher
+
+    # -- generation --------------------------------------------------------
+    def _prefill(self, tokens: list[int]) -> int:
+        """Evaluate ``tokens``, reusing the context's common prefix; returns its length."""
+        import llama_cpp
+
+        llm = self.llm
+        if len(tokens) + 1 > self.context_size:
+            raise ModelError(f"prompt of {len(tokens)} tokens does not fit the context of {self.context_size}")
+        held = llm.input_ids[: llm.n_tokens].tolist()
+        prefix = 0
+        for a, b in zip(held, tokens[:-1]):  # keep >= 1 token to evaluate, for fresh logits
+            if a != b:
+                break
+            prefix += 1
+        memory = llama_cpp.llama_get_memory(llm.ctx)
+        if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
+            prefix = 0  # this context cannot drop a suffix: start over
+        if prefix == 0:
+            llama_cpp.llama_memory_clear(memory, True)
+        llm.n_tokens = prefix
+        llm.eval(tokens[prefix:])
+        return prefix
+
+    def complete(self, request: CompletionRequest) -> Completion:
+        if request.images:
+            raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+        started = time.perf_counter()
+        tokens = self.tokenize(self.prompt_text(request.system, request.user))
+        if request.constraint is not None and self.grammar_engine == "gbnf":
+            return self._complete_gbnf(request, tokens, started)
+        cached = self._prefill(tokens)
+        rng = np.random.default_rng(request.seed)
+        matcher = self._matcher(request) if request.constraint is not None else None
+        labels = request.constraint.labels if request.constraint is not None else tuple(
+            o["label"] for o in request.hints.get("options", ()))
+        import llama_cpp
+
+        vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
+        out: list[int] = []
+        text = ""
+        scores = None
+        stop_reason = "length"
+        for _ in range(request.max_tokens):
+            logits = self._logits()
+            if self.action_scores and scores is None and labels and at_action_slot(text):
+                scores = option_probabilities(logits, self._letter_token_ids(labels))
+            if matcher is not None:
+                apply_bitmask(logits, matcher.compute_bitmask())
+            token = sample_token(logits, request.temperature, rng)
+            if matcher is not None and not matcher.consume_token(token):
+                raise ModelError(f"llguidance refused token {token}: {matcher.get_error()}")
+            if llama_cpp.llama_vocab_is_eog(vocab, token):
+                stop_reason = "stop"
+                break
+            out.append(token)
+            text = self.llm.detokenize(out).decode(errors="ignore")
+            if matcher is not None and matcher.is_stopped():
+                stop_reason = "stop"
+                break
+            if matcher is None and answer_finished(text):
+                stop_reason = "stop"
+                break
+            self.llm.eval([token])
+        return Completion(text, len(tokens), len(out), time.perf_counter() - started, cached, scores, stop_reason)
+
+    def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float) -> Completion:
+        from llama_cpp import LlamaGrammar
+
+        held = self.llm.input_ids[: self.llm.n_tokens].tolist()
+        cached = self.llm.longest_token_prefix(held, tokens)
+        grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+        result = self.llm.create_completion(
+            tokens, max_tokens=request.max_tokens, temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
+            seed=request.seed, grammar=grammar, repeat_penalty=1.0,
+        )
+        choice = result["choices"][0]
+        usage = result["usage"]
+        return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
+                          time.perf_counter() - started, min(cached, len(tokens) - 1), None,
+                          "stop" if choice["finish_reason"] == "stop" else "length")

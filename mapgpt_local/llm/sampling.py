@@ -1,0 +1,48 @@
+"""Backend-independent decoding pieces: sampling, token masks, stop tests, option scores."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+_ANSWER_DONE = re.compile(r"Action\W{0,6}\s*[A-Za-z](?![A-Za-z])")
+_ACTION_SLOT = re.compile(r"(Action:\s?|\"Action\":\s*\")$")
+
+
+def sample_token(logits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
+    """Greedy at temperature 0, else a draw from softmax(logits / T)."""
+    if temperature <= 0:
+        return int(np.argmax(logits))
+    z = logits.astype(np.float64) / temperature
+    z -= np.max(z)
+    p = np.exp(z)
+    p /= p.sum()
+    return int(rng.choice(len(p), p=p))
+
+
+def apply_bitmask(logits: np.ndarray, bitmask: bytes) -> None:
+    """Set to -inf every token whose bit is 0 in an llguidance bitmask (little-endian words)."""
+    n = logits.shape[0]
+    allowed = np.unpackbits(np.frombuffer(bitmask, dtype=np.uint8), bitorder="little")[:n]
+    logits[: allowed.shape[0]][allowed == 0] = -np.inf
+    logits[allowed.shape[0]:] = -np.inf
+
+
+def answer_finished(text: str) -> bool:
+    """Unconstrained text: stop once an ``Action: X`` has been written."""
+    return _ANSWER_DONE.search(text.rsplit("\n", 1)[-1]) is not None
+
+
+def at_action_slot(text: str) -> bool:
+    """True when the next token is the action letter (``Action: `` just written)."""
+    return _ACTION_SLOT.search(text) is not None
+
+
+def option_probabilities(logits: np.ndarray, letter_tokens: dict[str, int]) -> dict[str, float]:
+    """Softmax of the raw logits restricted to the option letters' tokens."""
+    values = np.array([logits[t] for t in letter_tokens.values()], dtype=np.float64)
+    values -= values.max()
+    p = np.exp(values)
+    p /= p.sum()
+    return {letter: float(x) for letter, x in zip(letter_tokens, p)}
