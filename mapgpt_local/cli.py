@@ -80,7 +80,8 @@ def default_split(dataset: str, split: str | None) -> str:
     return split or ("demo" if dataset == "demo" else "val_unseen")
 
 
-def print_metrics(metrics: dict, out=sys.stdout) -> None:
+def print_metrics(metrics: dict, out=None) -> None:
+    out = out or sys.stdout
     for key in METRIC_ORDER:
         if key in metrics:
             value = metrics[key]

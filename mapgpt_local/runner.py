@@ -133,6 +133,8 @@ def run(
     output = Path(output)
     check_config(output, config)
     rows = read_preds(output / PREDS)
+    # rewrite what was read, so a line cut short by a kill is not appended to
+    (output / PREDS).write_text("".join(json.dumps(r) + "\n" for r in rows.values()))
     todo = [ep for ep in episodes if ep.id not in rows]
     env = NavEnv(data.graphs, max_actions=max_actions)
     started = time.perf_counter()

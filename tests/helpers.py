@@ -26,3 +26,38 @@ def run_demo(data, episode_id, answers, **kw):
     agent = demo_agent(data, answers, **kw)
     result = run_episode(NavEnv(data.graphs), agent, ep)
     return result, agent.episode_record()
+
+
+class RecordingBackend:
+    """Wraps a backend and keeps every request it served."""
+
+    def __init__(self, inner):
+        self.inner, self.requests = inner, []
+        self.name, self.model, self.context_size = inner.name, inner.model, inner.context_size
+
+    def count_tokens(self, text):
+        return self.inner.count_tokens(text)
+
+    def complete(self, request):
+        self.requests.append(request)
+        return self.inner.complete(request)
+
+
+def varied_requests(data, n: int, response_formats=("text",), **prompt):
+    """``n`` real step requests from the demo episodes (both tasks, many option sets),
+    gathered by driving the agent with the rule backend."""
+    from mapgpt_local.llm.simple import RuleBackend
+
+    recorder = RecordingBackend(RuleBackend())
+    episodes = load_episodes(data, "demo", "demo")
+    env = NavEnv(data.graphs)
+    for i, ep in enumerate(episodes):
+        fmt = response_formats[i % len(response_formats)]
+        agent = demo_agent(data, [], response_format=fmt, **prompt)
+        agent.backend = recorder
+        run_episode(env, agent, ep)
+    requests = recorder.requests
+    step = max(1, len(requests) // n)
+    chosen = requests[::step][:n]
+    assert len(chosen) == n, f"only {len(requests)} requests gathered"
+    return chosen

@@ -34,6 +34,16 @@ class AnswerConstraint:
         }
 
     @property
+    def max_answer_tokens(self) -> int:
+        """A token budget no answer of this shape can exceed (a token is at least one
+        character; 64 covers the field names and separators), so a constrained
+        answer is never cut off by the generation limit."""
+        return self.thought_chars + self.distance_chars + self.planning_chars + 64
+
+    def token_budget(self, requested: int) -> int:
+        return max(requested, self.max_answer_tokens)
+
+    @property
     def tags(self) -> set[str]:
         return {"planning"} if self.planning else set()
 
@@ -63,5 +73,8 @@ def render_lark(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
     import llguidance
 
     if c.response_format == "json":
-        return llguidance.grammar_from("json_schema", json.dumps(render_json_schema(c, grammar_dir)))
+        schema = render_json_schema(c, grammar_dir)
+        # compact separators: free whitespace lets a small model pad until the token limit
+        schema["x-guidance"] = {"whitespace_flexible": False, "key_separator": ": ", "item_separator": ", "}
+        return llguidance.grammar_from("json_schema", json.dumps(schema))
     return llguidance.grammar_from("gbnf", render_gbnf(c, grammar_dir))

@@ -105,7 +105,8 @@ class TransformersBackend:
         if c.response_format == "json":
             from outlines_core.json_schema import build_regex_from_schema
 
-            regex = build_regex_from_schema(json.dumps(render_json_schema(c, self.grammar_dir)))
+            # one optional space between JSON tokens: free whitespace lets small models pad forever
+            regex = build_regex_from_schema(json.dumps(render_json_schema(c, self.grammar_dir)), whitespace_pattern=r"[ ]?")
         else:
             regex = render_regex(c, self.grammar_dir)
         if regex not in self._indexes:
@@ -162,7 +163,8 @@ class TransformersBackend:
         out: list[int] = []
         text, scores, stop_reason = "", None, "length"
         ids = list(self._held)
-        for _ in range(request.max_tokens):
+        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
+        for _ in range(budget):
             if self.action_scores and scores is None and labels and at_action_slot(text):
                 scores = option_probabilities(logits_t.float().numpy(), self._letter_token_ids(labels))
             if processor is not None:

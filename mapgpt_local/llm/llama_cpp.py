@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -123,7 +124,9 @@ class LlamaCppBackend:
 
         if self._lltokenizer is None:
             vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
-            self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(vocab)
+            with warnings.catch_warnings():  # it calls a deprecated alias once per vocabulary entry
+                warnings.simplefilter("ignore", DeprecationWarning)
+                self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(vocab)
         matcher = llguidance.LLMatcher(self._lltokenizer, render_lark(request.constraint, self.grammar_dir))
         if matcher.is_error():
             raise ModelError(f"llguidance rejected the answer grammar: {matcher.get_error()}")
@@ -171,7 +174,8 @@ class LlamaCppBackend:
         text = ""
         scores = None
         stop_reason = "length"
-        for _ in range(request.max_tokens):
+        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
+        for _ in range(budget):
             logits = self._logits()
             if self.action_scores and scores is None and labels and at_action_slot(text):
                 scores = option_probabilities(logits, self._letter_token_ids(labels))
@@ -201,7 +205,7 @@ class LlamaCppBackend:
         cached = self.llm.longest_token_prefix(held, tokens)
         grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
         result = self.llm.create_completion(
-            tokens, max_tokens=request.max_tokens, temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
+            tokens, max_tokens=request.constraint.token_budget(request.max_tokens), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
             seed=request.seed, grammar=grammar, repeat_penalty=1.0,
         )
         choice = result["choices"][0]

@@ -28,6 +28,10 @@ class ModelSpec:
         return bool(self.source.get("gguf")) or str(self.source.get("path", "")).endswith(".gguf")
 
     def available(self) -> tuple[bool, str]:
+        if self.backend == "transformers" and self.gguf:
+            missing = [m for m in ("gguf", "accelerate") if importlib.util.find_spec(m) is None]
+            if missing:
+                return False, f"transformers needs {' and '.join(missing)} to load a GGUF"
         if "package" in self.source:
             if importlib.util.find_spec(self.source["package"]) is None:
                 return False, f"package {self.source['package']} is not installed"
