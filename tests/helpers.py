@@ -43,7 +43,7 @@ class RecordingBackend:
         return self.inner.complete(request)
 
 
-def varied_requests(data, n: int, response_formats=("text",), **prompt):
+def varied_requests(data, n: int, response_formats=("text",), one_stage=False, **prompt):
     """``n`` real step requests from the demo episodes (both tasks, many option sets),
     gathered by driving the agent with the rule backend."""
     from mapgpt_local.llm.simple import RuleBackend
@@ -53,7 +53,7 @@ def varied_requests(data, n: int, response_formats=("text",), **prompt):
     env = NavEnv(data.graphs)
     for i, ep in enumerate(episodes):
         fmt = response_formats[i % len(response_formats)]
-        agent = demo_agent(data, [], response_format=fmt, **prompt)
+        agent = demo_agent(data, [], one_stage=one_stage, response_format=fmt, **prompt)
         agent.backend = recorder
         run_episode(env, agent, ep)
     requests = recorder.requests

@@ -4,6 +4,7 @@ constrained with outlines (regex / JSON schema), with KV prefix reuse."""
 from __future__ import annotations
 
 import json
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,10 +62,12 @@ class TransformersBackend:
     grammar_dir: Path | None = None
     action_scores: bool = False
     name: str = "transformers"
-    _outlines_backend: object = field(default=None, init=False, repr=False)
+    _vocabulary: object = field(default=None, init=False, repr=False)
     _indexes: dict = field(default_factory=dict, init=False, repr=False)
     _held: list[int] = field(default_factory=list, init=False, repr=False)
     _past: object = field(default=None, init=False, repr=False)
+    _cache_kwarg: str | None = field(default=None, init=False, repr=False)
+    _enders: dict = field(default_factory=dict, init=False, repr=False)
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False) -> "TransformersBackend":
@@ -93,24 +96,49 @@ class TransformersBackend:
     def _letter_token_ids(self, labels) -> dict[str, int]:
         return {l: self.tokenizer(l, add_special_tokens=False)["input_ids"][0] for l in labels}
 
+    def _bound_field(self, logits_t, text: str, constraint) -> None:
+        """Past a free-text field's character bound, admit only tokens that end the field."""
+        json_mode = constraint.response_format == "json"
+        field_text = _open_field(text, json_mode)
+        if field_text is None:
+            return
+        name, value = field_text
+        bound = {"thought": constraint.thought_chars, "distance": constraint.distance_chars,
+                 "planning": constraint.planning_chars}[name]
+        if len(value) < bound:
+            return
+        end = '"' if json_mode else "\n"
+        if end not in self._enders:
+            vocab = self.tokenizer.convert_ids_to_tokens(list(range(len(self.tokenizer))))
+            self._enders[end] = [i for i, t in enumerate(vocab)
+                                 if end in self.tokenizer.convert_tokens_to_string([t])]
+        import torch
+
+        allowed = torch.full_like(logits_t, float("-inf"))
+        keep = self._enders[end]
+        allowed[keep] = logits_t[keep]
+        if torch.isfinite(allowed).any():
+            logits_t.copy_(allowed)
+
     def _processor_for(self, request: CompletionRequest):
-        import outlines
-        from outlines.backends.outlines_core import OutlinesCoreBackend, OutlinesCoreLogitsProcessor
+        from outlines.backends.outlines_core import OutlinesCoreLogitsProcessor
         from outlines_core import Index
 
         c = request.constraint
-        if self._outlines_backend is None:
-            wrapped = outlines.from_transformers(self.model_obj, self.processor or self.tokenizer)
-            self._outlines_backend = OutlinesCoreBackend(wrapped)
+        if self._vocabulary is None:
+            self._vocabulary = outlines_vocabulary(self.tokenizer)
         if c.response_format == "json":
             from outlines_core.json_schema import build_regex_from_schema
 
+            schema = render_json_schema(c, self.grammar_dir)
+            for prop in schema["properties"].values():  # bounds are enforced while decoding (grammars/README.md)
+                prop.pop("maxLength", None)
             # one optional space between JSON tokens: free whitespace lets small models pad forever
-            regex = build_regex_from_schema(json.dumps(render_json_schema(c, self.grammar_dir)), whitespace_pattern=r"[ ]?")
+            regex = build_regex_from_schema(json.dumps(schema), whitespace_pattern=r"[ ]?")
         else:
             regex = render_regex(c, self.grammar_dir)
         if regex not in self._indexes:
-            self._indexes[regex] = Index(regex, self._outlines_backend.vocabulary)
+            self._indexes[regex] = Index(regex, self._vocabulary)
         return OutlinesCoreLogitsProcessor(self._indexes[regex], "torch")
 
     # -- generation --------------------------------------------------------
@@ -125,6 +153,19 @@ class TransformersBackend:
             return self.processor(text=text, images=pics, return_tensors="pt")
         return self.tokenizer(text, return_tensors="pt", add_special_tokens=not bool(getattr(self.tokenizer, "chat_template", None)))
 
+    def _forward(self, input_ids, **extra):
+        """One forward pass on top of the held cache (the kwarg was renamed in transformers 5)."""
+        torch, _ = _import_stack()
+        if self._cache_kwarg is None:
+            import inspect
+
+            params = inspect.signature(self.model_obj.forward).parameters
+            self._cache_kwarg = "cache" if "cache" in params else "past_key_values"
+        with torch.no_grad():
+            out = self.model_obj(input_ids=input_ids, use_cache=True, **{self._cache_kwarg: self._past}, **extra)
+        self._past = out.get("cache") or out.get("past_key_values")
+        return out.logits[0, -1]
+
     def _prefill(self, inputs):
         """First forward pass; text prompts reuse the held KV cache's common prefix."""
         torch, _ = _import_stack()
@@ -137,19 +178,18 @@ class TransformersBackend:
                 if a != b:
                     break
                 prefix += 1
+            surplus = self._past.get_seq_length() - prefix
             try:
-                self._past.crop(prefix)
-            except Exception:
-                prefix = 0
+                if surplus > 0:
+                    self._past.crop(-surplus)  # a negative crop removes tokens, in transformers 4 and 5
+            except (ValueError, RuntimeError, NotImplementedError, AttributeError):
+                prefix = 0  # e.g. sliding-window layers that cannot be cut back
         if prefix == 0:
             self._past = None
         extra = {k: v for k, v in inputs.items() if k not in ("input_ids", "attention_mask")}
-        with torch.no_grad():
-            out = self.model_obj(input_ids=inputs["input_ids"][:, prefix:], past_key_values=self._past,
-                                 use_cache=True, **extra)
-        self._past = out.past_key_values
+        logits = self._forward(inputs["input_ids"][:, prefix:], **extra)
         self._held = ids
-        return out.logits[0, -1], prefix, len(ids)
+        return logits, prefix, len(ids)
 
     def complete(self, request: CompletionRequest) -> Completion:
         torch, _ = _import_stack()
@@ -169,6 +209,7 @@ class TransformersBackend:
                 scores = option_probabilities(logits_t.float().numpy(), self._letter_token_ids(labels))
             if processor is not None:
                 logits_t = processor(torch.tensor([ids]), logits_t.unsqueeze(0).clone())[0]
+                self._bound_field(logits_t, text, request.constraint)
             token = sample_token(logits_t.float().numpy(), request.temperature, rng)
             if token in eos:
                 stop_reason = "stop"
@@ -179,12 +220,63 @@ class TransformersBackend:
             if processor is None and answer_finished(text):
                 stop_reason = "stop"
                 break
-            with torch.no_grad():
-                step = self.model_obj(input_ids=torch.tensor([[token]]), past_key_values=self._past, use_cache=True)
-            self._past = step.past_key_values
+            logits_t = self._forward(torch.tensor([[token]]))
             self._held = list(ids)
-            logits_t = step.logits[0, -1]
         return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason)
+
+
+_BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")
+
+
+def outlines_vocabulary(tokenizer):
+    """outlines-core's Vocabulary: each token's text as it appears in generated output.
+
+    SentencePiece vocabularies (Gemma, Llama 2) mark a leading space with U+2581 and
+    spell single bytes as <0xNN>; byte-level BPE vocabularies decode through the
+    tokenizer. Special tokens are left out (EOS is given separately).
+    """
+    from outlines_core import Vocabulary
+
+    vocab = tokenizer.get_vocab()
+    special = set(tokenizer.all_special_ids)
+    sentencepiece = sum(t.startswith("\u2581") for t in vocab) > len(vocab) // 10
+    texts: dict[str, list[int]] = {}
+    for token, tid in vocab.items():
+        if tid in special:
+            continue
+        if sentencepiece:
+            byte = _BYTE_TOKEN.match(token)
+            if byte:
+                value = int(byte.group(1), 16)
+                if value >= 0x80:
+                    continue  # a fragment of a multi-byte character: never needed by the grammar
+                text = chr(value)
+            else:
+                text = token.replace("\u2581", " ")
+        else:
+            text = tokenizer.convert_tokens_to_string([token])
+        if text:
+            texts.setdefault(text, []).append(tid)
+    eos = tokenizer.eos_token_id
+    return Vocabulary(eos, texts)
+
+
+_FIELD_START = {
+    False: re.compile(r"(Thought|Distance|New Planning): "),
+    True: re.compile(r'"(Thought|New Planning)"\s*:\s*"'),
+}
+_FIELD_NAMES = {"Thought": "thought", "Distance": "distance", "New Planning": "planning"}
+
+
+def _open_field(text: str, json_mode: bool) -> tuple[str, str] | None:
+    """The free-text field being written at the end of ``text``, and its value so far."""
+    starts = list(_FIELD_START[json_mode].finditer(text))
+    if not starts:
+        return None
+    last = starts[-1]
+    value = text[last.end():]
+    closed = re.search(r'(?<!\\)"', value) if json_mode else "\n" in value
+    return None if closed else (_FIELD_NAMES[last.group(1)], value)
 
 
 def _is_multimodal(path: Path) -> bool:
