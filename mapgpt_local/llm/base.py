@@ -33,6 +33,7 @@ class Completion:
     """A model's answer with its accounting.
 
     ``cached_tokens`` are prompt tokens served from a cache (KV reuse);
+    ``prefill_seconds`` is the part of ``seconds`` spent evaluating the prompt;
     ``option_scores`` maps option letters to their probability at ``Action:``.
     """
 
@@ -43,6 +44,7 @@ class Completion:
     cached_tokens: int = 0
     option_scores: dict[str, float] | None = None
     stop_reason: str = "stop"
+    prefill_seconds: float = 0.0
 
 
 @runtime_checkable

@@ -195,6 +195,7 @@ class TransformersBackend:
         torch, _ = _import_stack()
         started = time.perf_counter()
         logits_t, cached, n_in = self._prefill(self._inputs(request))
+        prefill = time.perf_counter() - started
         processor = self._processor_for(request) if request.constraint is not None else None
         labels = request.constraint.labels if request.constraint is not None else tuple(
             o["label"] for o in request.hints.get("options", ()))
@@ -222,7 +223,7 @@ class TransformersBackend:
                 break
             logits_t = self._forward(torch.tensor([[token]]))
             self._held = list(ids)
-        return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason)
+        return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
 
 
 _BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")

@@ -79,7 +79,7 @@ class LlamaCppBackend:
         n_ctx = n_ctx or spec.context_size
         try:
             with _quiet_stderr():
-                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads, seed=seed, verbose=False)
+                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads or os.cpu_count(), seed=seed, verbose=False)
         except ValueError as exc:
             raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
         return cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed)
@@ -160,49 +160,71 @@ class LlamaCppBackend:
             raise ModelError(f"model {self.model} takes no images; use --system two-stage")
         started = time.perf_counter()
         tokens = self.tokenize(self.prompt_text(request.system, request.user))
-        if request.constraint is not None and self.grammar_engine == "gbnf":
-            return self._complete_gbnf(request, tokens, started)
         cached = self._prefill(tokens)
-        rng = np.random.default_rng(request.seed)
+        prefill = time.perf_counter() - started
+        if request.constraint is not None and self.grammar_engine == "gbnf":
+            return self._complete_gbnf(request, tokens, started, cached, prefill)
         matcher = self._matcher(request) if request.constraint is not None else None
         labels = request.constraint.labels if request.constraint is not None else tuple(
             o["label"] for o in request.hints.get("options", ()))
+        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
+        out, scores, stop_reason = self._decode(matcher, labels, budget, request.temperature,
+                                                np.random.default_rng(request.seed))
+        text = self.llm.detokenize(out).decode(errors="ignore")
+        return Completion(text, len(tokens), len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
+
+    def _decode(self, matcher, labels, budget: int, temperature: float, rng) -> tuple[list[int], dict | None, str]:
+        """The sampling loop, after the prompt is evaluated.
+
+        Under a grammar: tokens the grammar forces are taken without sampling and
+        evaluated in one batch; otherwise the token is sampled from the raw logits
+        and the full token mask is computed only if the grammar rejects it. Both are
+        exact: accepting an allowed draw from p is a draw from p restricted to the
+        allowed set (rejection sampling), and the masked redraw covers the rest.
+        """
         import llama_cpp
 
         vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
         out: list[int] = []
-        text = ""
+        text = b""
         scores = None
-        stop_reason = "length"
-        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
-        for _ in range(budget):
-            logits = self._logits()
-            if self.action_scores and scores is None and labels and at_action_slot(text):
+        while len(out) < budget:
+            logits = None
+            if self.action_scores and scores is None and labels and at_action_slot(text.decode(errors="ignore")):
+                logits = self._logits()
                 scores = option_probabilities(logits, self._letter_token_ids(labels))
-            if matcher is not None:
-                apply_bitmask(logits, matcher.compute_bitmask())
-            token = sample_token(logits, request.temperature, rng)
-            if matcher is not None and not matcher.consume_token(token):
-                raise ModelError(f"llguidance refused token {token}: {matcher.get_error()}")
-            if llama_cpp.llama_vocab_is_eog(vocab, token):
-                stop_reason = "stop"
-                break
-            out.append(token)
-            text = self.llm.detokenize(out).decode(errors="ignore")
+            forced = matcher.compute_ff_tokens() if matcher is not None else []
+            if forced:
+                forced = forced[: budget - len(out)]
+                if not matcher.consume_tokens(forced):
+                    raise ModelError(f"llguidance refused its own forced tokens: {matcher.get_error()}")
+                new = forced
+            else:
+                logits = self._logits() if logits is None else logits
+                token = sample_token(logits, temperature, rng)
+                if matcher is not None and matcher.validate_tokens([token]) == 0:
+                    apply_bitmask(logits, matcher.compute_bitmask())
+                    token = sample_token(logits, temperature, rng)
+                if matcher is not None and not matcher.consume_token(token):
+                    raise ModelError(f"llguidance refused token {token}: {matcher.get_error()}")
+                if llama_cpp.llama_vocab_is_eog(vocab, token):
+                    return out, scores, "stop"
+                new = [token]
+            out.extend(new)
+            text += self.llm.detokenize(new)
             if matcher is not None and matcher.is_stopped():
-                stop_reason = "stop"
-                break
-            if matcher is None and answer_finished(text):
-                stop_reason = "stop"
-                break
-            self.llm.eval([token])
-        return Completion(text, len(tokens), len(out), time.perf_counter() - started, cached, scores, stop_reason)
+                return out, scores, "stop"
+            if matcher is None and answer_finished(text.decode(errors="ignore")):
+                return out, scores, "stop"
+            self.llm.eval(new)
+        return out, scores, "length"
 
-    def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float) -> Completion:
+    def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float, cached: int,
+                       prefill: float) -> Completion:
+        """llama.cpp's own grammar sampler; the prompt is already evaluated, so
+        create_completion finds it cached and re-evaluates only its last token."""
         from llama_cpp import LlamaGrammar
 
-        held = self.llm.input_ids[: self.llm.n_tokens].tolist()
-        cached = self.llm.longest_token_prefix(held, tokens)
         grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
         result = self.llm.create_completion(
             tokens, max_tokens=request.constraint.token_budget(request.max_tokens), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
@@ -211,5 +233,5 @@ class LlamaCppBackend:
         choice = result["choices"][0]
         usage = result["usage"]
         return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, min(cached, len(tokens) - 1), None,
-                          "stop" if choice["finish_reason"] == "stop" else "length")
+                          time.perf_counter() - started, cached, None,
+                          "stop" if choice["finish_reason"] == "stop" else "length", prefill)
