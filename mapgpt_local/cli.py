@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--grammar-engine", default="llguidance", choices=["llguidance", "gbnf"], help="llama.cpp constraint engine")
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
     g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
+    g.add_argument("--chat-format", default=None, help="override the registry's chat_format (e.g. llava-1-5 with --mmproj)")
 
     score = sub.add_parser("score", help="score a standard R2R-format submission file")
     add_data_args(score)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 from .agents import BASELINES
@@ -24,6 +25,8 @@ def build_backend(args):
     from .llm.registry import ModelRegistry
 
     spec = ModelRegistry.load().resolve(args.model, backend=name)
+    if args.chat_format:
+        spec = dataclasses.replace(spec, chat_format=args.chat_format)
     if name == "llama-cpp":
         from .llm.llama_cpp import LlamaCppBackend
 

@@ -41,6 +41,28 @@ def check_gguf(path: Path) -> None:
         raise ModelError(f"{path} is not a GGUF file (starts with {magic!r}); is it corrupt or a different format?")
 
 
+VISION_HANDLERS = {
+    "llava-1-5": "Llava15ChatHandler",
+    "llava-1-6": "Llava16ChatHandler",
+    "moondream": "MoondreamChatHandler",
+    "nanollava": "NanoLlavaChatHandler",
+    "llama-3-vision-alpha": "Llama3VisionAlphaChatHandler",
+    "minicpm-v-2.6": "MiniCPMv26ChatHandler",
+    "qwen2.5-vl": "Qwen25VLChatHandler",
+}
+
+
+def vision_chat_handler(chat_format: str, projector: Path):
+    """llama-cpp-python's chat handler for a multimodal GGUF, by the registry's chat_format."""
+    from llama_cpp import llama_chat_format
+
+    name = VISION_HANDLERS.get(chat_format)
+    if name is None:
+        raise ModelError(f"chat_format {chat_format!r} names no vision chat handler; one of: {', '.join(VISION_HANDLERS)}")
+    with _quiet_stderr():
+        return getattr(llama_chat_format, name)(clip_model_path=str(projector), verbose=False)
+
+
 @dataclass
 class LlamaCppBackend:
     """One loaded GGUF model.
@@ -60,6 +82,7 @@ class LlamaCppBackend:
     action_scores: bool = False
     chat_format: str = "auto"
     seed: int = 0
+    multimodal: bool = False
     name: str = "llama-cpp"
     _lltokenizer: object = field(default=None, init=False, repr=False)
     _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
@@ -73,16 +96,20 @@ class LlamaCppBackend:
             raise ModelError("llama-cpp-python is not installed: pip install -e '.[llama]'") from None
         path = spec.locate()
         check_gguf(path)
-        if mmproj or spec.mmproj():
-            raise ModelError("multimodal GGUFs (--mmproj) are not supported by this backend yet; "
-                             "use --backend transformers for the one-stage system")
+        projector = Path(mmproj) if mmproj else spec.mmproj()
+        handler = None
+        if projector is not None:
+            check_gguf(projector)
+            handler = vision_chat_handler(spec.chat_format, projector)
         n_ctx = n_ctx or spec.context_size
         try:
             with _quiet_stderr():
-                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads or os.cpu_count(), seed=seed, verbose=False)
+                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads or os.cpu_count(), seed=seed,
+                            verbose=False, chat_handler=handler)
         except ValueError as exc:
             raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
-        return cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed)
+        return cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed,
+                   multimodal=handler is not None)
 
     # -- text and tokens --------------------------------------------------
     def prompt_text(self, system: str, user: str) -> str:
@@ -157,7 +184,9 @@ class LlamaCppBackend:
 
     def complete(self, request: CompletionRequest) -> Completion:
         if request.images:
-            raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+            if not self.multimodal:
+                raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
+            return self._complete_vision(request)
         started = time.perf_counter()
         tokens = self.tokenize(self.prompt_text(request.system, request.user))
         cached = self._prefill(tokens)
@@ -218,6 +247,35 @@ class LlamaCppBackend:
                 return out, scores, "stop"
             self.llm.eval(new)
         return out, scores, "length"
+
+    def _complete_vision(self, request: CompletionRequest) -> Completion:
+        """Images through llama-cpp-python's vision chat handler; the constraint uses
+        llama.cpp's GBNF sampler (the handler owns the sampling loop)."""
+        import base64
+
+        from llama_cpp import LlamaGrammar
+
+        started = time.perf_counter()
+        content = []
+        for label, path in request.images:
+            data = base64.b64encode(Path(path).read_bytes()).decode()
+            content += [{"type": "text", "text": f"{label}:"},
+                        {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{data}"}}]
+        content.append({"type": "text", "text": request.user})
+        grammar = None
+        budget = request.max_tokens
+        if request.constraint is not None:
+            grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+            budget = request.constraint.token_budget(request.max_tokens)
+        result = self.llm.create_chat_completion(
+            messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
+            grammar=grammar, max_tokens=budget, temperature=request.temperature, seed=request.seed,
+            top_k=0, top_p=1.0, min_p=0.0, repeat_penalty=1.0,
+        )
+        choice, usage = result["choices"][0], result["usage"]
+        return Completion(choice["message"]["content"] or "", usage["prompt_tokens"], usage["completion_tokens"],
+                          time.perf_counter() - started, 0, None,
+                          "stop" if choice["finish_reason"] == "stop" else "length")
 
     def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float, cached: int,
                        prefill: float) -> Completion:
