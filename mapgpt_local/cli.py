@@ -11,7 +11,7 @@ from pathlib import Path
 from .errors import MapGPTError
 
 METRIC_ORDER = ("n", "tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw", "cls", "steps",
-                "backtrack_ratio", "correction_rate", "parse_failures", "tokens_in_per_step",
+                "backtrack_ratio", "correction_rate", "parse_failures", "parse_failure_rate", "tokens_in_per_step",
                 "tokens_out_per_step", "seconds_per_step", "cached_prompt_share")
 
 

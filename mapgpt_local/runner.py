@@ -11,7 +11,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from .agents.base import Agent
-from .data.datasets import DataDir
+from .data.datasets import DataDir, read_json
 from .data.episodes import Episode
 from .errors import DataError, MapGPTError
 from .metrics import aggregate, score_episode
@@ -155,9 +155,7 @@ def run(
 
 def score_submission(data: DataDir, episodes: list[Episode], submission_path: Path) -> tuple[dict, list[dict]]:
     """Score a standard R2R-format submission against ``episodes``."""
-    rows = json.loads(Path(submission_path).read_text()) if Path(submission_path).is_file() else None
-    if rows is None:
-        raise DataError(f"missing file: {submission_path}")
+    rows = read_json(Path(submission_path))
     if not isinstance(rows, list):
         raise DataError(f"{submission_path}: expected a list of {{instr_id, trajectory}}")
     by_id = {ep.id: ep for ep in episodes}

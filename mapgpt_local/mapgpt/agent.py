@@ -195,6 +195,7 @@ def summarize_runs(rows: list[dict]) -> dict:
     return {
         "llm_calls": calls,
         "parse_failures": sum(a.get("parse_failures", 0) for a in agents),
+        "parse_failure_rate": per(sum(a.get("parse_failures", 0) for a in agents)),
         "shrunk_steps": sum(a.get("shrunk_steps", 0) for a in agents),
         "tokens_in_per_step": per(tokens_in),
         "tokens_out_per_step": per(sum(a.get("tokens_out", 0) for a in agents)),

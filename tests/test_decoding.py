@@ -1,0 +1,63 @@
+"""Rendered answer constraints, checked without a model."""
+
+import json
+import re
+
+import pytest
+
+from mapgpt_local.decoding import AnswerConstraint, render_gbnf, render_json_schema, render_regex
+from mapgpt_local.errors import MapGPTError
+
+GOOD = "Thought: the kitchen is to the right\nDistance: 3 m\nNew Planning: enter the kitchen, stop at the fridge\nAction: C"
+
+
+def test_gbnf_admits_exactly_the_offered_letters():
+    gbnf = render_gbnf(AnswerConstraint(labels=("B", "C"), thought_chars=120))
+    assert 'action ::= "B" | "C"' in gbnf
+    assert "thought ::= [^\\n]{1,120}" in gbnf
+    assert '"New Planning: "' in gbnf
+    assert '"A"' not in gbnf  # stop is not offered
+
+
+def test_gbnf_without_planning_drops_the_field():
+    gbnf = render_gbnf(AnswerConstraint(labels=("A", "B"), planning=False))
+    assert "planning ::= \"\"" in gbnf and "New Planning" not in gbnf
+
+
+def test_regex_accepts_valid_answers_and_rejects_other_letters():
+    rx = re.compile(render_regex(AnswerConstraint(labels=("A", "B", "C"))))
+    assert rx.fullmatch(GOOD)
+    assert not rx.fullmatch(GOOD[:-1] + "D")
+    assert not rx.fullmatch(GOOD.replace("Distance", "Dist"))
+    no_plan = re.compile(render_regex(AnswerConstraint(labels=("A", "C"), planning=False)))
+    assert no_plan.fullmatch("Thought: t\nDistance: d\nAction: C")
+    assert not no_plan.fullmatch(GOOD)
+
+
+def test_json_schema_shape():
+    schema = render_json_schema(AnswerConstraint(labels=("B", "C"), thought_chars=50))
+    assert schema["properties"]["Action"] == {"enum": ["B", "C"]}
+    assert schema["properties"]["Thought"]["maxLength"] == 50
+    assert schema["required"] == ["Thought", "New Planning", "Action"]
+    assert render_json_schema(AnswerConstraint(labels=("A",), planning=False))["required"] == ["Thought", "Action"]
+
+
+def test_grammar_is_valid_for_llguidance():
+    llguidance = pytest.importorskip("llguidance")
+    from mapgpt_local.decoding import render_lark
+
+    for c in (AnswerConstraint(labels=("A", "B")), AnswerConstraint(labels=("B",), response_format="json"),
+              AnswerConstraint(labels=("A", "C"), planning=False)):
+        is_error, messages = llguidance.LLMatcher.validate_grammar_with_warnings(render_lark(c))
+        assert not is_error and not messages, messages
+
+
+def test_token_budget_covers_the_longest_answer():
+    c = AnswerConstraint(labels=("A",), thought_chars=10, planning_chars=10, distance_chars=5)
+    assert c.token_budget(8) == 10 + 10 + 5 + 64 and c.token_budget(500) == 500
+
+
+def test_user_grammar_folder_with_an_unknown_placeholder(tmp_path):
+    (tmp_path / "answer.gbnf").write_text('root ::= "Action: " ${nope}\n')
+    with pytest.raises(MapGPTError, match=r"answer.gbnf: unknown placeholder \$\{nope\}"):
+        render_gbnf(AnswerConstraint(labels=("A",)), tmp_path)

@@ -1,0 +1,53 @@
+import json
+
+import pytest
+
+from mapgpt_local.cli import main
+from mapgpt_local.errors import ModelError
+from mapgpt_local.llm.registry import ModelRegistry
+
+
+def test_shipped_registry_resolves_defaults_and_names():
+    reg = ModelRegistry.load()
+    assert reg.resolve(None, "llama-cpp").name == "gemma3-270m"
+    spec = reg.resolve("gemma3-270m-hf", "transformers")
+    assert spec.gguf and spec.backend == "transformers"
+    with pytest.raises(ModelError, match="is for backend 'llama-cpp', not 'transformers'"):
+        reg.resolve("gemma3-270m", "transformers")
+    with pytest.raises(ModelError, match="unknown model 'zzz'"):
+        reg.resolve("zzz", "llama-cpp")
+
+
+def test_paths_resolve_to_ad_hoc_entries(tmp_path):
+    model = tmp_path / "m.gguf"
+    model.write_bytes(b"GGUF")
+    spec = ModelRegistry.load().resolve(str(model), "llama-cpp")
+    assert spec.locate() == model and spec.gguf
+
+
+def test_missing_user_model_says_how_to_get_it(tmp_path):
+    path = tmp_path / "reg.json"
+    path.write_text(json.dumps({"models": [{"name": "big", "backend": "llama-cpp", "source": {"path": str(tmp_path / "big.gguf")},
+                                            "obtain": "copy big.gguf there"}]}))
+    reg = ModelRegistry.load(path)
+    ok, why = reg.models["big"].available()
+    assert not ok and "does not exist" in why
+    with pytest.raises(ModelError, match="To get it: copy big.gguf there"):
+        reg.models["big"].locate()
+
+
+def test_malformed_registry_entries(tmp_path):
+    path = tmp_path / "reg.json"
+    path.write_text(json.dumps({"models": [{"name": "x", "backend": "vllm", "source": {"path": "p"}}]}))
+    with pytest.raises(ModelError, match="unknown backend 'vllm'"):
+        ModelRegistry.load(path)
+    path.write_text(json.dumps({"models": [{"name": "x", "backend": "llama-cpp", "source": {}, "colour": 1}]}))
+    with pytest.raises(ModelError, match="model entry 0"):
+        ModelRegistry.load(path)
+
+
+def test_models_command_lists_availability(capsys):
+    assert main(["models"]) == 0
+    out = capsys.readouterr().out
+    assert "gemma3-270m" in out and "(default)" in out
+    assert "missing" in out and "to get it:" in out  # the example user-provided entries
