@@ -150,3 +150,13 @@ def test_real_r2r_scripted_episode_reproduces_a_known_trajectory(real_data, tmp_
     assert [t[0] for t in result.trajectory] == list(ep.path)
     assert result.scores["sr"] == 1 and result.scores["ne"] == 0 and result.scores["ndtw"] == pytest.approx(1)
     assert agent.episode_record()["parse_failures"] == 0
+
+
+def test_a_failing_episode_keeps_the_finished_ones(tmp_path, capsys):
+    script = tmp_path / "script.json"
+    script.write_text(json.dumps({"1_0": ["Thought: a\nAction: A", "Thought: b\nAction: B", "Thought: c\nAction: B",
+                                          "Thought: d\nAction: A"]}))
+    out = tmp_path / "run"
+    assert run_cli("run", "--backend", "scripted", "--script", script, "--limit", "2", "--output", out, "--quiet") == 2
+    assert "no answers for episode '1_1'" in capsys.readouterr().err
+    assert [r["instr_id"] for r in read_rows(out)] == ["1_0"]

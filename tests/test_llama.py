@@ -125,3 +125,16 @@ def test_main_job_runs_mapgpt_with_the_default_model(tmp_path, capsys):
     assert metrics["n"] == 1 and metrics["parse_failures"] == 0
     assert 0 < metrics["cached_prompt_share"] < 1 and metrics["tokens_in_per_step"] > 0
     assert "metrics" in capsys.readouterr().out
+
+
+def test_chat_template_from_gguf_metadata_is_used(backend):
+    """The default model is a base model (no template); a GGUF that carries one gets it."""
+    assert "tokenizer.chat_template" not in backend.llm.metadata
+    assert backend.prompt_text("SYS", "USR").startswith("SYS\n\nUSR")
+    backend.llm.metadata["tokenizer.chat_template"] = (
+        "{% for m in messages %}<|{{ m['role'] }}|>{{ m['content'] }}{% endfor %}"
+        "{% if add_generation_prompt %}<|assistant|>{% endif %}")
+    try:
+        assert backend.prompt_text("SYS", "USR") == "<|system|>SYS<|user|>USR<|assistant|>"
+    finally:
+        del backend.llm.metadata["tokenizer.chat_template"]

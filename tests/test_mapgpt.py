@@ -193,8 +193,13 @@ def test_long_prompt_is_shrunk_and_recorded(demo):
 
     ep = next(e for e in load_episodes(demo, "demo", "demo") if e.id == "2_0")
     agent = demo_agent(demo, [])
-    # words stand for tokens here: the system prompt is ~480, the first step's message ~100
-    agent.backend = ScriptedBackend([answer(l) for l in "AAAAAA"], context_size=900)
+    # words stand for tokens here: system 414, answer reserve 300+300+40+64 plus a 32 margin,
+    # step messages 98, 134, 190, 246 words: a 200-word budget fits the first three
+    agent.backend = ScriptedBackend([answer(l) for l in "AAAAAA"], context_size=414 + 736 + 200)
     run_episode(NavEnv(demo.graphs), agent, ep)
-    shrunk = [s["shrunk"] for s in agent.episode_record()["steps"] if s["shrunk"]]
-    assert shrunk and shrunk[0][0].startswith("history: dropped")
+    steps = agent.episode_record()["steps"]
+    assert [s["shrunk"] for s in steps[:3]] == [[], [], []]
+    # the fourth step does not fit even with one history entry left, so Supplementary Info went too
+    assert steps[3]["shrunk"] == ["supplementary: ids only"]
+    assert "(steps 0-1 omitted), step 2:" in steps[3]["prompt"] and "\nPlaces " in steps[3]["prompt"]
+    assert len(steps[3]["prompt"].split()) <= 200

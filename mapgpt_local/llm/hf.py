@@ -14,7 +14,7 @@ import numpy as np
 from ..decoding.constraint import render_json_schema, render_regex
 from ..errors import ModelError
 from .base import Completion, CompletionRequest
-from .layout import completion_text, messages
+from .layout import completion_text
 from .registry import ModelSpec
 from .sampling import answer_finished, at_action_slot, option_probabilities, sample_token
 
@@ -78,17 +78,22 @@ class TransformersBackend:
 
     # -- text and tokens --------------------------------------------------
     def prompt_text(self, system: str, user: str, images=()) -> str:
-        template_owner = self.processor if self.processor is not None else self.tokenizer
-        if getattr(template_owner, "chat_template", None):
-            content = [{"type": "image"} for _ in images] + [{"type": "text", "text": user}] if self.processor else user
-            msgs = [{"role": "system", "content": system}, {"role": "user", "content": content}]
-            try:
-                return template_owner.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
-            except Exception:  # some templates reject a system role: fold it into the user turn
-                merged = system + "\n\n" + user
-                msgs = [{"role": "user", "content": [{"type": "image"} for _ in images] + [{"type": "text", "text": merged}] if self.processor else merged}]
-                return template_owner.apply_chat_template(msgs, add_generation_prompt=True, tokenize=False)
-        return completion_text(system, user)
+        owner = self.processor if self.processor is not None else self.tokenizer
+        if not getattr(owner, "chat_template", None):
+            return completion_text(system, user)
+
+        def content(text: str):
+            if self.processor is None:
+                return text
+            return [{"type": "image"} for _ in images] + [{"type": "text", "text": text}]
+
+        try:
+            return owner.apply_chat_template([{"role": "system", "content": system},
+                                              {"role": "user", "content": content(user)}],
+                                             add_generation_prompt=True, tokenize=False)
+        except Exception:  # some templates reject a system role: fold it into the user turn
+            return owner.apply_chat_template([{"role": "user", "content": content(system + "\n\n" + user)}],
+                                             add_generation_prompt=True, tokenize=False)
 
     def count_tokens(self, text: str) -> int:
         return len(self.tokenizer(text, add_special_tokens=False)["input_ids"])
@@ -138,7 +143,10 @@ class TransformersBackend:
         else:
             regex = render_regex(c, self.grammar_dir)
         if regex not in self._indexes:
-            self._indexes[regex] = Index(regex, self._vocabulary)
+            try:
+                self._indexes[regex] = Index(regex, self._vocabulary)
+            except ValueError as exc:
+                raise ModelError(f"model {self.model} cannot follow the answer grammar: {exc}") from None
         return OutlinesCoreLogitsProcessor(self._indexes[regex], "torch")
 
     # -- generation --------------------------------------------------------
@@ -205,6 +213,7 @@ class TransformersBackend:
         text, scores, stop_reason = "", None, "length"
         ids = list(self._held)
         budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
+        budget = min(budget, self.context_size - n_in)  # never decode past the context
         for _ in range(budget):
             if self.action_scores and scores is None and labels and at_action_slot(text):
                 scores = option_probabilities(logits_t.float().numpy(), self._letter_token_ids(labels))

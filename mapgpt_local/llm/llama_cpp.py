@@ -197,6 +197,7 @@ class LlamaCppBackend:
         labels = request.constraint.labels if request.constraint is not None else tuple(
             o["label"] for o in request.hints.get("options", ()))
         budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
+        budget = min(budget, self.context_size - len(tokens))  # never decode past the context
         out, scores, stop_reason = self._decode(matcher, labels, budget, request.temperature,
                                                 np.random.default_rng(request.seed))
         text = self.llm.detokenize(out).decode(errors="ignore")

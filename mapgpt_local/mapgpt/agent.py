@@ -24,6 +24,9 @@ from .templates import PromptTemplates
 from .topo_map import TopologicalMap
 
 
+LAYOUT_MARGIN = 32  # tokens the chat template or completion layout adds around the messages
+
+
 @dataclass(frozen=True)
 class MapGPTConfig:
     prompt: PromptSettings = field(default_factory=PromptSettings)
@@ -88,10 +91,11 @@ class MapGPTAgent:
             planning_chars=c.planning_chars,
         )
 
-    def _fit(self, values: dict[str, str], st: EpisodeState) -> tuple[str, list[str]]:
-        """The user message, shrunk by policy when it does not fit the context."""
+    def _fit(self, values: dict[str, str], st: EpisodeState, constraint: AnswerConstraint | None) -> tuple[str, list[str]]:
+        """The user message, shrunk by policy when prompt plus answer would not fit the context."""
         settings, task = self.config.prompt, st.episode.task
-        budget = self.backend.context_size - self.config.max_tokens - self.backend.count_tokens(st.system)
+        answer = constraint.token_budget(self.config.max_tokens) if constraint else self.config.max_tokens
+        budget = self.backend.context_size - answer - LAYOUT_MARGIN - self.backend.count_tokens(st.system)
         user = render_user(self.templates, task, settings, values)
         if self.backend.count_tokens(user) <= budget:
             return user, []
@@ -119,12 +123,13 @@ class MapGPTAgent:
         )
         surroundings = self.observer.surroundings(scan, here) if st.episode.task == "reverie" else ""
         values = step_values(st.episode, st.tmap, options, st.history, st.planning, surroundings, settings)
-        user, shrunk = self._fit(values, st)
+        constraint = self._constraint(options) if self.config.constrained else None
+        user, shrunk = self._fit(values, st, constraint)
         images = tuple((f"Image {p}", path) for p, path in prompt_images(st.tmap, options)) if settings.one_stage else ()
         request = CompletionRequest(
             system=st.system,
             user=user,
-            constraint=self._constraint(options) if self.config.constrained else None,
+            constraint=constraint,
             images=images,
             max_tokens=self.config.max_tokens,
             temperature=self.config.temperature,

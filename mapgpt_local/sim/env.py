@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Union
 
@@ -104,7 +105,7 @@ class NavEnv:
         graph = self.graphs[episode.scan]
         graph.require(episode.start)
         self.episode = episode
-        self.state = AgentState(episode.scan, episode.start, episode.heading % (2 * 3.141592653589793), 0.0)
+        self.state = AgentState(episode.scan, episode.start, episode.heading % math.tau, 0.0)
         self.trajectory = [(self.state.viewpoint, self.state.heading, self.state.elevation)]
         self.actions_taken = 0
         self.done = False
