@@ -12,7 +12,8 @@ _PACKAGE = Path(__file__).resolve().parent
 
 
 def resource_dir(name: str) -> Path:
-    for candidate in (_PACKAGE.parent / name, _PACKAGE / "_resources" / name):
+    # the packaged copy first: in site-packages the parent folder is shared with other packages
+    for candidate in (_PACKAGE / "_resources" / name, _PACKAGE.parent / name):
         if candidate.is_dir():
             return candidate
     raise FileNotFoundError(f"resource folder {name!r} not found next to {_PACKAGE}")

@@ -138,3 +138,9 @@ def test_chat_template_from_gguf_metadata_is_used(backend):
         assert backend.prompt_text("SYS", "USR") == "<|system|>SYS<|user|>USR<|assistant|>"
     finally:
         del backend.llm.metadata["tokenizer.chat_template"]
+
+
+def test_prompt_gets_exactly_one_bos(backend):
+    bos = backend.llm.token_bos()
+    assert backend.tokenize("Hello")[:1] == [bos] and backend.tokenize("Hello").count(bos) == 1
+    assert backend.tokenize("<bos>Hello").count(bos) == 1

@@ -124,7 +124,9 @@ class LlamaCppBackend:
         return completion_text(system, user)
 
     def tokenize(self, text: str) -> list[int]:
-        return self.llm.tokenize(text.encode(), add_bos=True, special=True)
+        """Prompt tokens, with one BOS (a chat template may already write it)."""
+        bos = self.llm.detokenize([self.llm.token_bos()], special=True).decode(errors="ignore")
+        return self.llm.tokenize(text.encode(), add_bos=not (bos and text.startswith(bos)), special=True)
 
     def count_tokens(self, text: str) -> int:
         return len(self.llm.tokenize(text.encode(), add_bos=False, special=True))
