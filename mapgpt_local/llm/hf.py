@@ -16,7 +16,7 @@ from ..errors import ModelError
 from .base import Completion, CompletionRequest
 from .layout import completion_text
 from .registry import ModelSpec
-from .sampling import answer_finished, at_action_slot, option_probabilities, sample_token
+from .sampling import answer_finished, apply_bitmask, at_action_slot, option_probabilities, sample_token
 
 
 def _import_stack():
@@ -63,6 +63,7 @@ class TransformersBackend:
     action_scores: bool = False
     name: str = "transformers"
     _vocabulary: object = field(default=None, init=False, repr=False)
+    _token_texts: dict | None = field(default=None, init=False, repr=False)
     _indexes: dict = field(default_factory=dict, init=False, repr=False)
     _held: list[int] = field(default_factory=list, init=False, repr=False)
     _past: object = field(default=None, init=False, repr=False)
@@ -101,37 +102,37 @@ class TransformersBackend:
     def _letter_token_ids(self, labels) -> dict[str, int]:
         return {l: self.tokenizer(l, add_special_tokens=False)["input_ids"][0] for l in labels}
 
-    def _bound_field(self, logits_t, text: str, constraint) -> None:
-        """Past a free-text field's character bound, admit only tokens that end the field."""
+    def _field_enders(self, text: str, constraint) -> np.ndarray | None:
+        """Past a free-text field's character bound, the tokens that end the field
+        (None while within bounds or outside a field)."""
         json_mode = constraint.response_format == "json"
-        field_text = _open_field(text, json_mode)
-        if field_text is None:
-            return
-        name, value = field_text
+        open_field = _open_field(text, json_mode)
+        if open_field is None:
+            return None
+        name, value = open_field
         bound = {"thought": constraint.thought_chars, "distance": constraint.distance_chars,
                  "planning": constraint.planning_chars}[name]
         if len(value) < bound:
-            return
+            return None
         end = '"' if json_mode else "\n"
         if end not in self._enders:
-            vocab = self.tokenizer.convert_ids_to_tokens(list(range(len(self.tokenizer))))
-            self._enders[end] = [i for i, t in enumerate(vocab)
-                                 if end in self.tokenizer.convert_tokens_to_string([t])]
-        import torch
+            self._enders[end] = np.array(sorted(i for t, ids in self._texts().items() if end in t for i in ids),
+                                         dtype=np.int64)
+        return self._enders[end]
 
-        allowed = torch.full_like(logits_t, float("-inf"))
-        keep = self._enders[end]
-        allowed[keep] = logits_t[keep]
-        if torch.isfinite(allowed).any():
-            logits_t.copy_(allowed)
+    def _texts(self) -> dict[str, list[int]]:
+        if self._token_texts is None:
+            self._token_texts = token_texts(self.tokenizer)
+        return self._token_texts
 
-    def _processor_for(self, request: CompletionRequest):
-        from outlines.backends.outlines_core import OutlinesCoreLogitsProcessor
-        from outlines_core import Index
+    def _guide_for(self, request: CompletionRequest):
+        from outlines_core import Guide, Index
 
         c = request.constraint
         if self._vocabulary is None:
-            self._vocabulary = outlines_vocabulary(self.tokenizer)
+            from outlines_core import Vocabulary
+
+            self._vocabulary = Vocabulary(self.tokenizer.eos_token_id, self._texts())
         if c.response_format == "json":
             from outlines_core.json_schema import build_regex_from_schema
 
@@ -147,7 +148,7 @@ class TransformersBackend:
                 self._indexes[regex] = Index(regex, self._vocabulary)
             except ValueError as exc:
                 raise ModelError(f"model {self.model} cannot follow the answer grammar: {exc}") from None
-        return OutlinesCoreLogitsProcessor(self._indexes[regex], "torch")
+        return Guide(self._indexes[regex])
 
     # -- generation --------------------------------------------------------
     def _inputs(self, request: CompletionRequest):
@@ -204,49 +205,64 @@ class TransformersBackend:
         started = time.perf_counter()
         logits_t, cached, n_in = self._prefill(self._inputs(request))
         prefill = time.perf_counter() - started
-        processor = self._processor_for(request) if request.constraint is not None else None
+        guide = self._guide_for(request) if request.constraint is not None else None
         labels = request.constraint.labels if request.constraint is not None else tuple(
             o["label"] for o in request.hints.get("options", ()))
         rng = np.random.default_rng(request.seed)
         eos = set(np.atleast_1d(self.model_obj.generation_config.eos_token_id or self.tokenizer.eos_token_id or []).tolist())
         out: list[int] = []
         text, scores, stop_reason = "", None, "length"
-        ids = list(self._held)
         budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
         budget = min(budget, self.context_size - n_in)  # never decode past the context
         for _ in range(budget):
+            logits = logits_t.float().numpy()
             if self.action_scores and scores is None and labels and at_action_slot(text):
-                scores = option_probabilities(logits_t.float().numpy(), self._letter_token_ids(labels))
-            if processor is not None:
-                logits_t = processor(torch.tensor([ids]), logits_t.unsqueeze(0).clone())[0]
-                self._bound_field(logits_t, text, request.constraint)
-            token = sample_token(logits_t.float().numpy(), request.temperature, rng)
-            if token in eos:
+                scores = option_probabilities(logits, self._letter_token_ids(labels))
+            token = sample_token(logits, request.temperature, rng)
+            if guide is not None:
+                token = self._constrain(guide, token, logits, text, request, rng)
+            if token in eos:  # under a guide, only allowed once the answer is complete
                 stop_reason = "stop"
                 break
+            if guide is not None:
+                guide.advance(token, return_tokens=False)
             out.append(token)
-            ids.append(token)
             text = self.tokenizer.decode(out, skip_special_tokens=True)
-            if processor is None and answer_finished(text):
+            if guide is None and answer_finished(text):
                 stop_reason = "stop"
                 break
             logits_t = self._forward(torch.tensor([[token]]))
-            self._held = list(ids)
+            self._held.append(token)
         return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
+
+    def _constrain(self, guide, token: int, logits: np.ndarray, text: str, request, rng) -> int:
+        """Keep a draw the guide accepts (exact, by rejection sampling); otherwise
+        redraw under the full token mask, narrowed to field-ending tokens past a bound."""
+        enders = self._field_enders(text, request.constraint)
+        if guide.accepts_tokens([token]) and (enders is None or bool(np.any(enders == token))):
+            return token
+        bitmask = np.zeros((logits.shape[0] + 31) // 32, dtype=np.int32)
+        guide.write_mask_into(bitmask.ctypes.data, bitmask.size, 4)
+        masked = logits.copy()
+        apply_bitmask(masked, bitmask.tobytes())
+        if enders is not None:
+            narrowed = np.full_like(masked, -np.inf)
+            narrowed[enders] = masked[enders]
+            if np.isfinite(narrowed).any():
+                masked = narrowed
+        return sample_token(masked, request.temperature, rng)
 
 
 _BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")
 
 
-def outlines_vocabulary(tokenizer):
-    """outlines-core's Vocabulary: each token's text as it appears in generated output.
+def token_texts(tokenizer) -> dict[str, list[int]]:
+    """Each token's text as it appears in generated output -> the token ids spelling it.
 
     SentencePiece vocabularies (Gemma, Llama 2) mark a leading space with U+2581 and
     spell single bytes as <0xNN>; byte-level BPE vocabularies decode through the
-    tokenizer. Special tokens are left out (EOS is given separately).
+    tokenizer. Special tokens are left out (outlines-core takes EOS separately).
     """
-    from outlines_core import Vocabulary
-
     vocab = tokenizer.get_vocab()
     special = set(tokenizer.all_special_ids)
     sentencepiece = sum(t.startswith("\u2581") for t in vocab) > len(vocab) // 10
@@ -267,8 +283,7 @@ def outlines_vocabulary(tokenizer):
             text = tokenizer.convert_tokens_to_string([token])
         if text:
             texts.setdefault(text, []).append(tid)
-    eos = tokenizer.eos_token_id
-    return Vocabulary(eos, texts)
+    return texts
 
 
 _FIELD_START = {
