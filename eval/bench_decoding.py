@@ -27,7 +27,7 @@ from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.llm.registry import ModelRegistry  # noqa: E402
 from mapgpt_local.mapgpt import MapGPTAgent, MapGPTConfig, PromptTemplates  # noqa: E402
 from mapgpt_local.mapgpt.agent import summarize_runs  # noqa: E402
-from mapgpt_local.observe import CaptionStore, ObjectIndex, Observer  # noqa: E402
+from mapgpt_local.observe import Observer  # noqa: E402
 from mapgpt_local.runner import run_episode  # noqa: E402
 from mapgpt_local.sim import NavEnv  # noqa: E402
 from tests.helpers import varied_requests  # noqa: E402
@@ -61,8 +61,7 @@ def reset_cache(backend) -> None:
 
 
 def agent_figures(backend, data, episodes: int, thought: int, planning: int) -> dict:
-    observer = Observer(ObjectIndex(data.bboxes), CaptionStore.from_file(data.root / "captions.json"))
-    agent = MapGPTAgent(backend, observer, PromptTemplates.load(),
+    agent = MapGPTAgent(backend, Observer.from_data(data), PromptTemplates.load(),
                         MapGPTConfig(thought_chars=thought, planning_chars=planning))
     env = NavEnv(data.graphs)
     rows, started = [], time.perf_counter()

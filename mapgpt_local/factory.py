@@ -48,16 +48,15 @@ def build_agent(args, data: DataDir):
         return (cls(seed=args.seed) if args.agent == "random" else cls()), None
 
     from .mapgpt import MapGPTAgent, MapGPTConfig, PromptSettings, PromptTemplates, summarize_runs
-    from .observe import CaptionStore, ImageStore, ObjectIndex, Observer
+    from .observe import Observer
 
     one_stage = args.system == "one-stage"
-    images = None
+    image_root = None
     if one_stage:
-        root = args.image_root or data.root / "images"
-        if not Path(root).is_dir():
-            raise MapGPTError(f"--system one-stage needs images: {root} does not exist (pass --image-root)")
-        images = ImageStore(Path(root))
-    observer = Observer(ObjectIndex(data.bboxes), CaptionStore.from_file(args.captions or data.root / "captions.json"), images)
+        image_root = args.image_root or data.root / "images"
+        if not Path(image_root).is_dir():
+            raise MapGPTError(f"--system one-stage needs images: {image_root} does not exist (pass --image-root)")
+    observer = Observer.from_data(data, captions=args.captions, image_root=image_root)
     config = MapGPTConfig(
         prompt=PromptSettings(
             one_stage=one_stage,

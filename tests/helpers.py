@@ -5,7 +5,7 @@ from __future__ import annotations
 from mapgpt_local.data import load_episodes
 from mapgpt_local.llm.simple import ScriptedBackend
 from mapgpt_local.mapgpt import MapGPTAgent, MapGPTConfig, PromptSettings, PromptTemplates
-from mapgpt_local.observe import CaptionStore, ImageStore, ObjectIndex, Observer
+from mapgpt_local.observe import Observer
 from mapgpt_local.runner import run_episode
 from mapgpt_local.sim import NavEnv
 
@@ -15,8 +15,7 @@ def answer(letter: str, plan: str = "Go on toward the goal.") -> str:
 
 
 def demo_agent(data, answers, *, one_stage=False, **prompt) -> MapGPTAgent:
-    observer = Observer(ObjectIndex(data.bboxes), CaptionStore.from_file(data.root / "captions.json"),
-                        ImageStore(data.root / "images") if one_stage else None)
+    observer = Observer.from_data(data, image_root=data.root / "images" if one_stage else None)
     config = MapGPTConfig(prompt=PromptSettings(one_stage=one_stage, **prompt))
     return MapGPTAgent(ScriptedBackend(list(answers)), observer, PromptTemplates.load(), config)
 

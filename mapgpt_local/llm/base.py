@@ -27,6 +27,19 @@ class CompletionRequest:
     seed: int = 0
     hints: dict = field(default_factory=dict, compare=False)
 
+    @property
+    def option_labels(self) -> tuple[str, ...]:
+        """The option letters on offer (from the constraint, or the hints when unconstrained)."""
+        if self.constraint is not None:
+            return self.constraint.labels
+        return tuple(o["label"] for o in self.hints.get("options", ()))
+
+    def token_budget(self, prompt_tokens: int = 0, context_size: int | None = None) -> int:
+        """Tokens the answer may take: at least the constraint's worst case (so a
+        constrained answer is never cut off), never past the context."""
+        budget = self.constraint.token_budget(self.max_tokens) if self.constraint else self.max_tokens
+        return budget if context_size is None else min(budget, context_size - prompt_tokens)
+
 
 @dataclass(frozen=True)
 class Completion:

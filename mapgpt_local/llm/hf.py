@@ -16,7 +16,14 @@ from ..errors import ModelError
 from .base import Completion, CompletionRequest
 from .layout import completion_text
 from .registry import ModelSpec
-from .sampling import answer_finished, apply_bitmask, at_action_slot, option_probabilities, sample_token
+from .sampling import (
+    answer_finished,
+    apply_bitmask,
+    at_action_slot,
+    option_probabilities,
+    reusable_prefix,
+    sample_token,
+)
 
 
 def _import_stack():
@@ -177,16 +184,11 @@ class TransformersBackend:
 
     def _prefill(self, inputs):
         """First forward pass; text prompts reuse the held KV cache's common prefix."""
-        torch, _ = _import_stack()
         ids = inputs["input_ids"][0].tolist()
-        if len(ids) + 1 > self.context_size:
-            raise ModelError(f"prompt of {len(ids)} tokens does not fit the context of {self.context_size}")
-        prefix = 0
-        if self._past is not None and "pixel_values" not in inputs:
-            for a, b in zip(self._held, ids[:-1]):
-                if a != b:
-                    break
-                prefix += 1
+        prefix = reusable_prefix(self._held, ids, self.context_size)
+        if self._past is None or "pixel_values" in inputs:
+            prefix = 0
+        else:
             surplus = self._past.get_seq_length() - prefix
             try:
                 if surplus > 0:
@@ -206,15 +208,12 @@ class TransformersBackend:
         logits_t, cached, n_in = self._prefill(self._inputs(request))
         prefill = time.perf_counter() - started
         guide = self._guide_for(request) if request.constraint is not None else None
-        labels = request.constraint.labels if request.constraint is not None else tuple(
-            o["label"] for o in request.hints.get("options", ()))
+        labels = request.option_labels
         rng = np.random.default_rng(request.seed)
         eos = set(np.atleast_1d(self.model_obj.generation_config.eos_token_id or self.tokenizer.eos_token_id or []).tolist())
         out: list[int] = []
         text, scores, stop_reason = "", None, "length"
-        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
-        budget = min(budget, self.context_size - n_in)  # never decode past the context
-        for _ in range(budget):
+        for _ in range(request.token_budget(n_in, self.context_size)):
             logits = logits_t.float().numpy()
             if self.action_scores and scores is None and labels and at_action_slot(text):
                 scores = option_probabilities(logits, self._letter_token_ids(labels))

@@ -16,7 +16,14 @@ from ..errors import ModelError
 from .base import Completion, CompletionRequest
 from .layout import completion_text, messages
 from .registry import ModelSpec
-from .sampling import answer_finished, apply_bitmask, at_action_slot, option_probabilities, sample_token
+from .sampling import (
+    answer_finished,
+    apply_bitmask,
+    at_action_slot,
+    option_probabilities,
+    reusable_prefix,
+    sample_token,
+)
 
 
 @contextlib.contextmanager
@@ -167,14 +174,7 @@ class LlamaCppBackend:
         import llama_cpp
 
         llm = self.llm
-        if len(tokens) + 1 > self.context_size:
-            raise ModelError(f"prompt of {len(tokens)} tokens does not fit the context of {self.context_size}")
-        held = llm.input_ids[: llm.n_tokens].tolist()
-        prefix = 0
-        for a, b in zip(held, tokens[:-1]):  # keep >= 1 token to evaluate, for fresh logits
-            if a != b:
-                break
-            prefix += 1
+        prefix = reusable_prefix(llm.input_ids[: llm.n_tokens].tolist(), tokens, self.context_size)
         memory = llama_cpp.llama_get_memory(llm.ctx)
         if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
             prefix = 0  # this context cannot drop a suffix: start over
@@ -196,11 +196,8 @@ class LlamaCppBackend:
         if request.constraint is not None and self.grammar_engine == "gbnf":
             return self._complete_gbnf(request, tokens, started, cached, prefill)
         matcher = self._matcher(request) if request.constraint is not None else None
-        labels = request.constraint.labels if request.constraint is not None else tuple(
-            o["label"] for o in request.hints.get("options", ()))
-        budget = request.constraint.token_budget(request.max_tokens) if request.constraint else request.max_tokens
-        budget = min(budget, self.context_size - len(tokens))  # never decode past the context
-        out, scores, stop_reason = self._decode(matcher, labels, budget, request.temperature,
+        budget = request.token_budget(len(tokens), self.context_size)
+        out, scores, stop_reason = self._decode(matcher, request.option_labels, budget, request.temperature,
                                                 np.random.default_rng(request.seed))
         text = self.llm.detokenize(out).decode(errors="ignore")
         return Completion(text, len(tokens), len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
@@ -266,13 +263,11 @@ class LlamaCppBackend:
                         {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{data}"}}]
         content.append({"type": "text", "text": request.user})
         grammar = None
-        budget = request.max_tokens
         if request.constraint is not None:
             grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
-            budget = request.constraint.token_budget(request.max_tokens)
         result = self.llm.create_chat_completion(
             messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
-            grammar=grammar, max_tokens=budget, temperature=request.temperature, seed=request.seed,
+            grammar=grammar, max_tokens=request.token_budget(), temperature=request.temperature, seed=request.seed,
             top_k=0, top_p=1.0, min_p=0.0, repeat_penalty=1.0,
         )
         choice, usage = result["choices"][0], result["usage"]
@@ -288,7 +283,7 @@ class LlamaCppBackend:
 
         grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
         result = self.llm.create_completion(
-            tokens, max_tokens=request.constraint.token_budget(request.max_tokens), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
+            tokens, max_tokens=request.token_budget(len(tokens), self.context_size), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
             seed=request.seed, grammar=grammar, repeat_penalty=1.0,
         )
         choice = result["choices"][0]

@@ -6,6 +6,8 @@ import re
 
 import numpy as np
 
+from ..errors import ModelError
+
 _ANSWER_DONE = re.compile(r"Action\W{0,6}\s*[A-Za-z](?![A-Za-z])")
 _ACTION_SLOT = re.compile(r"(Action:\s?|\"Action\":\s*\")$")
 
@@ -46,3 +48,16 @@ def option_probabilities(logits: np.ndarray, letter_tokens: dict[str, int]) -> d
     p = np.exp(values)
     p /= p.sum()
     return {letter: float(x) for letter, x in zip(letter_tokens, p)}
+
+
+def reusable_prefix(held: list[int], tokens: list[int], context_size: int) -> int:
+    """How many leading prompt tokens the KV cache already holds (always leaving one
+    to evaluate, for fresh logits); raises when the prompt cannot fit the context."""
+    if len(tokens) + 1 > context_size:
+        raise ModelError(f"prompt of {len(tokens)} tokens does not fit the context of {context_size}")
+    prefix = 0
+    for a, b in zip(held, tokens[:-1]):
+        if a != b:
+            break
+        prefix += 1
+    return prefix

@@ -49,6 +49,7 @@ class EpisodeState:
     route: list[str] = field(default_factory=list)
     steps: list[dict] = field(default_factory=list)
     system: str = ""
+    system_tokens: int = 0
 
 
 def shrink_steps(values: dict[str, str], history: list[str], tmap: TopologicalMap):
@@ -77,8 +78,8 @@ class MapGPTAgent:
     state: EpisodeState | None = field(default=None, init=False)
 
     def reset(self, episode: Episode, graph: NavGraph) -> None:
-        settings = self.config.prompt
-        self.state = EpisodeState(episode, system=render_system(self.templates, episode.task, settings))
+        system = render_system(self.templates, episode.task, self.config.prompt)
+        self.state = EpisodeState(episode, system=system, system_tokens=self.backend.count_tokens(system))
 
     def _constraint(self, options: list[ActionOption]) -> AnswerConstraint:
         c = self.config
@@ -95,7 +96,7 @@ class MapGPTAgent:
         """The user message, shrunk by policy when prompt plus answer would not fit the context."""
         settings, task = self.config.prompt, st.episode.task
         answer = constraint.token_budget(self.config.max_tokens) if constraint else self.config.max_tokens
-        budget = self.backend.context_size - answer - LAYOUT_MARGIN - self.backend.count_tokens(st.system)
+        budget = self.backend.context_size - answer - LAYOUT_MARGIN - st.system_tokens
         user = render_user(self.templates, task, settings, values)
         if self.backend.count_tokens(user) <= budget:
             return user, []

@@ -99,6 +99,13 @@ class Observer:
     captions: CaptionStore
     images: ImageStore | None = None
 
+    @classmethod
+    def from_data(cls, data, *, captions: Path | None = None, image_root: Path | None = None) -> "Observer":
+        """An observer over a data directory: its BBoxes objects, ``captions`` (default
+        ``<data>/captions.json`` when present) and, for the one-stage system, ``image_root``."""
+        return cls(ObjectIndex(data.bboxes), CaptionStore.from_file(captions or data.root / "captions.json"),
+                   ImageStore(Path(image_root)) if image_root is not None else None)
+
     def describe(self, scan: str, viewpoint: str, view: int) -> ViewDescription:
         caption = self.captions.get(scan, viewpoint, view)
         objects = count_objects(self.objects.in_view(scan, viewpoint, view))
