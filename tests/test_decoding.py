@@ -14,9 +14,25 @@ GOOD = "Thought: the kitchen is to the right\nDistance: 3 m\nNew Planning: enter
 def test_gbnf_admits_exactly_the_offered_letters():
     gbnf = render_gbnf(AnswerConstraint(labels=("B", "C"), thought_chars=120))
     assert 'action ::= "B" | "C"' in gbnf
-    assert "thought ::= [^\\n]{1,120}" in gbnf
+    assert "thought ::= [ -~]{1,120}" in gbnf
     assert '"New Planning: "' in gbnf
     assert '"A"' not in gbnf  # stop is not offered
+
+
+def test_json_gbnf_bounds_each_field_and_needs_no_escapes():
+    gbnf = render_gbnf(AnswerConstraint(labels=("B", "C"), response_format="json", thought_chars=70, planning_chars=30))
+    assert 'text{1,70}' in gbnf and 'text{1,30}' in gbnf and 'action ::= "B" | "C"' in gbnf
+    assert "text ::= [ !#-\\[\\]-~]" in gbnf  # printable ASCII without quote and backslash
+
+
+def test_free_text_is_printable_ascii_in_every_grammar():
+    """What makes max_answer_tokens exact: one byte a character (see grammars/README.md)."""
+    schema = render_json_schema(AnswerConstraint(labels=("A",)))
+    pattern = re.compile(schema["properties"]["Thought"]["pattern"])
+    assert pattern.fullmatch("turn left, then 'stop' at [3]") and not pattern.fullmatch('say "hi"')
+    assert not pattern.fullmatch("caf\u00e9") and not pattern.fullmatch("a\\b")
+    rx = re.compile(render_regex(AnswerConstraint(labels=("A",))))
+    assert rx.fullmatch(GOOD[:-1] + "A") and not rx.fullmatch(GOOD.replace("kitchen", "k\u00fcche")[:-1] + "A")
 
 
 def test_gbnf_without_planning_drops_the_field():
@@ -46,10 +62,15 @@ def test_grammar_is_valid_for_llguidance():
     llguidance = pytest.importorskip("llguidance")
     from mapgpt_local.decoding import render_lark
 
-    for c in (AnswerConstraint(labels=("A", "B")), AnswerConstraint(labels=("B",), response_format="json"),
-              AnswerConstraint(labels=("A", "C"), planning=False)):
+    constraints = (AnswerConstraint(labels=("A", "B")), AnswerConstraint(labels=("B",), response_format="json"),
+                   AnswerConstraint(labels=("A", "C"), planning=False))
+    for c in constraints:
         is_error, messages = llguidance.LLMatcher.validate_grammar_with_warnings(render_lark(c))
         assert not is_error and not messages, messages
+    for c in constraints:  # the GBNF texts themselves, JSON one included
+        grammar = llguidance.grammar_from("gbnf", render_gbnf(c))
+        is_error, messages = llguidance.LLMatcher.validate_grammar_with_warnings(grammar)
+        assert not is_error, messages
 
 
 def test_token_budget_covers_the_longest_answer():

@@ -35,9 +35,11 @@ class AnswerConstraint:
 
     @property
     def max_answer_tokens(self) -> int:
-        """A token budget no answer of this shape can exceed (a token is at least one
-        character; 64 covers the field names and separators), so a constrained
-        answer is never cut off by the generation limit."""
+        """A token budget no answer of this shape can exceed, so a constrained answer
+        is never cut off by the generation limit: the grammars admit only printable
+        ASCII in free text (one byte a character), every token is at least one byte
+        (byte-fallback vocabularies spend a token per byte), and 64 covers the field
+        names and separators."""
         return self.thought_chars + self.distance_chars + self.planning_chars + 64
 
     def token_budget(self, requested: int) -> int:
@@ -54,7 +56,9 @@ def _template(name: str, grammar_dir: Path | None) -> tuple[str, str]:
 
 
 def render_gbnf(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
-    text, src = _template("answer.gbnf", grammar_dir)
+    """The step's GBNF: ``answer.gbnf``, or ``answer_json.gbnf`` for JSON answers
+    (llama.cpp's own schema converter drops ``maxLength`` next to a ``pattern``)."""
+    text, src = _template("answer_json.gbnf" if c.response_format == "json" else "answer.gbnf", grammar_dir)
     return fill(text, c.tags, c._values(" | ".join(f'"{l}"' for l in c.labels)), src) + "\n"
 
 
