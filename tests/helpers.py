@@ -37,6 +37,9 @@ class RecordingBackend:
     def count_tokens(self, text):
         return self.inner.count_tokens(text)
 
+    def count_image_tokens(self, images):
+        return self.inner.count_image_tokens(images)
+
     def complete(self, request):
         self.requests.append(request)
         return self.inner.complete(request)

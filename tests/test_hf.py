@@ -92,6 +92,12 @@ def test_vision_model_one_stage(tmp_path, demo):
         completion = backend.complete(dataclasses.replace(request, constraint=c, temperature=1.0, seed=i))
         parsed = parse_answer(completion.text, list(c.labels))
         assert parsed.ok and parsed.action in c.labels, completion.text
+    # 32x32 pictures, 16x16 patches and a class token ("full" feature strategy): 5 positions an image
+    request = max(requests, key=lambda r: len(r.images))
+    assert backend.count_image_tokens(request.images) == 5 * len(request.images)
+    length = lambda r: backend._inputs(r)["input_ids"].shape[-1]  # noqa: E731
+    one = dataclasses.replace(request, images=request.images[:1])
+    assert length(request) - length(one) == backend.count_image_tokens(request.images[1:])
 
 
 def test_mapgpt_run_with_transformers_backend(tmp_path):

@@ -177,12 +177,60 @@ def test_shrink_policy_order(demo):
     m.update(obs("a", [("b", 0, 12), ("c", 1.5, 15)]), views("b", "c"))
     m.update(obs("b", [("a", 3.1, 18)], 1), views("a"))
     values = {"history": "h", "supplementary": "\nPlace 2: <c>", "previous_planning": "p" * 200}
-    steps = list(shrink_steps(values, ["one", "two", "three"], m))
-    assert [w for w, _ in steps] == ["history: dropped 1 oldest", "history: dropped 2 oldest",
-                                     "supplementary: ids only", "previous planning: cut"]
+    steps = list(shrink_steps(values, ["one", "two", "three"], m, (), ()))
+    assert [w for w, _, _ in steps] == ["history: dropped 1 oldest", "history: dropped 2 oldest",
+                                        "supplementary: ids only", "previous planning: cut"]
     assert steps[0][1]["history"] == "(steps 0-0 omitted), step 1: two, step 2: three"
     assert steps[2][1]["supplementary"] == "\nPlaces 2"
     assert len(steps[3][1]["previous_planning"]) == 80
+    assert all(images == () for _, _, images in steps) and "images" not in steps[3][1]
+
+
+def test_shrinking_supplementary_info_stops_attaching_its_images():
+    m = TopologicalMap()
+    m.update(obs("a", [("b", 0, 12), ("c", 1.5, 15)]), views("b", "c"))
+    m.update(obs("b", [("a", 3.1, 18)], 1), views("a"))
+    everything = (("Image 0", "a.jpg"), ("Image 2", "c.jpg"))
+    options_only = (("Image 0", "a.jpg"),)
+    values = {"history": "h", "supplementary": "\nPlace 2 which is corresponding to Image 2",
+              "previous_planning": "p", "images": "Image 0, Image 2"}
+    steps = list(shrink_steps(values, ["one"], m, everything, options_only))
+    assert [(w, images) for w, _, images in steps] == [("supplementary: ids only", options_only),
+                                                       ("previous planning: cut", options_only)]
+    assert steps[0][1]["images"] == "Image 0" and steps[0][1]["supplementary"] == "\nPlaces 2"
+
+
+def test_image_tokens_count_against_the_context(demo):
+    """A one-stage step whose images alone overflow the budget drops the ghost images."""
+    from mapgpt_local.llm.simple import ScriptedBackend
+    from mapgpt_local.runner import run_episode
+    from mapgpt_local.sim import NavEnv
+    from tests.helpers import demo_agent
+
+    class CostlyImages(ScriptedBackend):
+        def count_image_tokens(self, images):
+            return 150 * len(images)
+
+    ep = next(e for e in load_episodes(demo, "demo", "demo") if e.id == "1_0")
+    agent = demo_agent(demo, [], one_stage=True)
+    system_words = agent.backend.count_tokens(render_system_for(agent, ep))
+    # room for the words of a step and four images, not five or six
+    agent.backend = CostlyImages([answer(l) for l in "ABCA"], context_size=system_words + 736 + 200 + 4 * 150)
+    run_episode(NavEnv(demo.graphs), agent, ep)
+    steps = agent.episode_record()["steps"]
+    assert steps[0]["shrunk"] == [] and len(steps[0]["images"]) == 1
+    squeezed = [s for s in steps if s["shrunk"]]
+    assert squeezed and all(s["shrunk"] == ["supplementary: ids only"] for s in squeezed)
+    for s in squeezed:
+        attached = s["prompt"].splitlines()[0].split(": ", 1)[1].split(", ")
+        assert len(attached) == len(s["images"]) <= 4
+        assert "corresponding to Image" not in s["prompt"].split("Supplementary Info:")[1].split("Action options")[0]
+
+
+def render_system_for(agent, episode) -> str:
+    from mapgpt_local.mapgpt.prompt import render_system
+
+    return render_system(agent.templates, episode.task, agent.config.prompt)
 
 
 def test_long_prompt_is_shrunk_and_recorded(demo):

@@ -76,6 +76,7 @@ class TransformersBackend:
     _past: object = field(default=None, init=False, repr=False)
     _cache_kwarg: str | None = field(default=None, init=False, repr=False)
     _enders: dict = field(default_factory=dict, init=False, repr=False)
+    _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False) -> "TransformersBackend":
@@ -105,6 +106,26 @@ class TransformersBackend:
 
     def count_tokens(self, text: str) -> int:
         return len(self.tokenizer(text, add_special_tokens=False)["input_ids"])
+
+    def count_image_tokens(self, images) -> int:
+        """The processor's expansion of one image placeholder, measured once per image size."""
+        if not images:
+            return 0
+        if self.processor is None:
+            raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+        from PIL import Image
+
+        total = 0
+        for _, path in images:
+            with Image.open(path) as im:
+                size = im.size
+                if size not in self._image_tokens:
+                    with_image = self.processor(text=self.prompt_text("", "x", [("", path)]), images=[im.convert("RGB")],
+                                                return_tensors="pt")["input_ids"].shape[-1]
+                    without = self.processor(text=self.prompt_text("", "x"), return_tensors="pt")["input_ids"].shape[-1]
+                    self._image_tokens[size] = with_image - without
+            total += self._image_tokens[size]
+        return total
 
     def _letter_token_ids(self, labels) -> dict[str, int]:
         return {l: self.tokenizer(l, add_special_tokens=False)["input_ids"][0] for l in labels}

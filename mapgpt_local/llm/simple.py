@@ -49,6 +49,9 @@ class ScriptedBackend:
     def count_tokens(self, text: str) -> int:
         return count_words(text)
 
+    def count_image_tokens(self, images) -> int:
+        return 0
+
     def complete(self, request: CompletionRequest) -> Completion:
         key = request.hints.get("episode_id", "") if isinstance(self.script, dict) else ""
         answers = self.script.get(key) if isinstance(self.script, dict) else self.script
@@ -86,6 +89,9 @@ class RuleBackend:
 
     def count_tokens(self, text: str) -> int:
         return count_words(text)
+
+    def count_image_tokens(self, images) -> int:
+        return 0
 
     def complete(self, request: CompletionRequest) -> Completion:
         started = time.perf_counter()

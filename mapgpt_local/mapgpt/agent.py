@@ -19,6 +19,7 @@ from .render import (
     carry_planning,
     prompt_images,
     render_history,
+    render_image_list,
 )
 from .templates import PromptTemplates
 from .topo_map import TopologicalMap
@@ -52,20 +53,23 @@ class EpisodeState:
     system_tokens: int = 0
 
 
-def shrink_steps(values: dict[str, str], history: list[str], tmap: TopologicalMap):
-    """Ever smaller versions of the step values, for prompts longer than the context.
+def shrink_steps(values: dict[str, str], history: list[str], tmap: TopologicalMap, images: tuple, option_images: tuple):
+    """Ever smaller ``(what, values, images)``, for prompts longer than the context.
 
     Policy: drop the oldest history entries first (keeping the last), then reduce
-    Supplementary Info to bare place ids, then cut Previous Planning to 80 characters.
+    Supplementary Info to bare place ids (one-stage: and stop attaching the images
+    only it referred to), then cut Previous Planning to 80 characters.
     """
     for k in range(1, len(history)):
-        yield f"history: dropped {k} oldest", {**values, "history": render_history(history, omit_oldest=k)}
+        yield f"history: dropped {k} oldest", {**values, "history": render_history(history, omit_oldest=k)}, images
     slim = {**values, "history": render_history(history, omit_oldest=max(len(history) - 1, 0))}
     ghosts = tmap.ghost_places()
     if ghosts:
         slim["supplementary"] = "\nPlaces " + ", ".join(map(str, ghosts))
-    yield "supplementary: ids only", slim
-    yield "previous planning: cut", {**slim, "previous_planning": slim["previous_planning"][:80]}
+    if images:
+        slim["images"] = render_image_list(list(option_images))
+    yield "supplementary: ids only", slim, option_images
+    yield "previous planning: cut", {**slim, "previous_planning": slim["previous_planning"][:80]}, option_images
 
 
 @dataclass
@@ -92,19 +96,25 @@ class MapGPTAgent:
             planning_chars=c.planning_chars,
         )
 
-    def _fit(self, values: dict[str, str], st: EpisodeState, constraint: AnswerConstraint | None) -> tuple[str, list[str]]:
-        """The user message, shrunk by policy when prompt plus answer would not fit the context."""
+    def _fit(self, values: dict[str, str], st: EpisodeState, constraint: AnswerConstraint | None,
+             images: tuple, option_images: tuple) -> tuple[str, tuple, list[str]]:
+        """The user message and its images, shrunk by policy when prompt plus answer
+        would not fit the context."""
         settings, task = self.config.prompt, st.episode.task
         answer = constraint.token_budget(self.config.max_tokens) if constraint else self.config.max_tokens
         budget = self.backend.context_size - answer - LAYOUT_MARGIN - st.system_tokens
+
+        def fits(user: str, attached: tuple) -> bool:
+            return self.backend.count_tokens(user) + self.backend.count_image_tokens(attached) <= budget
+
         user = render_user(self.templates, task, settings, values)
-        if self.backend.count_tokens(user) <= budget:
-            return user, []
-        for what, smaller in shrink_steps(values, st.history, st.tmap):
+        if fits(user, images):
+            return user, images, []
+        for what, smaller, attached in shrink_steps(values, st.history, st.tmap, images, option_images):
             user = render_user(self.templates, task, settings, smaller)
-            if self.backend.count_tokens(user) <= budget:
-                return user, [what]
-        return user, ["still longer than the context after every shrink"]
+            if fits(user, attached):
+                return user, attached, [what]
+        return user, attached, ["still longer than the context after every shrink"]
 
     def act(self, observation: Observation) -> Action:
         st = self.state
@@ -125,8 +135,9 @@ class MapGPTAgent:
         surroundings = self.observer.surroundings(scan, here) if st.episode.task == "reverie" else ""
         values = step_values(st.episode, st.tmap, options, st.history, st.planning, surroundings, settings)
         constraint = self._constraint(options) if self.config.constrained else None
-        user, shrunk = self._fit(values, st, constraint)
-        images = tuple((f"Image {p}", path) for p, path in prompt_images(st.tmap, options)) if settings.one_stage else ()
+        images, option_images = ((tuple(prompt_images(st.tmap, options)), tuple(prompt_images(st.tmap, options, ghosts=False)))
+                                 if settings.one_stage else ((), ()))
+        user, images, shrunk = self._fit(values, st, constraint, images, option_images)
         request = CompletionRequest(
             system=st.system,
             user=user,

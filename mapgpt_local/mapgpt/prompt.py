@@ -8,9 +8,11 @@ from ..data.episodes import Episode
 from ..templating import fill
 from .render import (
     ActionOption,
+    prompt_images,
     render_action_options,
     render_coordinate_map,
     render_history,
+    render_image_list,
     render_map,
     render_supplementary,
     render_trajectory,
@@ -62,6 +64,7 @@ def step_values(
         "surroundings": surroundings,
         "step": str(tmap_step(tmap)),
         "action_options": render_action_options(options),
+        "images": render_image_list(prompt_images(tmap, options)) if settings.one_stage else "",
     }
 
 

@@ -130,7 +130,18 @@ def carry_planning(new_planning: str) -> str:
     return new_planning.replace("new", "previous").replace("New", "Previous")
 
 
-def prompt_images(tmap: TopologicalMap, options: list[ActionOption]) -> list[tuple[int, object]]:
-    """One-stage: ``(place, image)`` for every image the prompt refers to, by Image id."""
-    places = sorted({o.place for o in options if o.place is not None} | set(tmap.ghost_places()))
-    return [(p, tmap.views[p].image) for p in places if tmap.views[p].image is not None]
+def prompt_images(tmap: TopologicalMap, options: list[ActionOption], ghosts: bool = True) -> list[tuple[str, object]]:
+    """One-stage: ``("Image k", image)`` for every image the prompt refers to, in place
+    order; ``ghosts=False`` leaves out those only Supplementary Info refers to."""
+    places = {o.place for o in options if o.place is not None} | (set(tmap.ghost_places()) if ghosts else set())
+    places = sorted(places)
+    return [(f"Image {p}", tmap.views[p].image) for p in places if tmap.views[p].image is not None]
+
+
+def render_image_list(images: list[tuple[str, object]]) -> str:
+    """The labels of the attached images, in the order they are attached.
+
+    Chat templates differ in where they put images (many put them all before
+    the text), so the prompt names them in order instead of relying on a
+    label sitting next to each image."""
+    return ", ".join(label for label, _ in images)
