@@ -79,11 +79,13 @@ def test_unconstrained_mode_runs_and_reports(backend, demo):
     parse_answer(completion.text, ["A", "B"])  # may or may not parse: that is what --no-grammar measures
 
 
-def test_gbnf_engine_also_holds(backend, demo):
-    request = short(varied_requests(demo, 50)[20], temperature=1.0)
+@pytest.mark.parametrize("response_format", ["text", "json"])
+def test_gbnf_engine_also_holds(backend, demo, response_format):
+    request = short(varied_requests(demo, 50, response_formats=(response_format,))[20], temperature=1.0)
+    assert request.constraint.response_format == response_format
     gbnf = dataclasses.replace(backend, grammar_engine="gbnf")
     text = gbnf.complete(request).text
-    parsed = parse_answer(text, list(request.constraint.labels))
+    parsed = parse_answer(text, list(request.constraint.labels), response_format)
     assert parsed.ok and parsed.action in request.constraint.labels, text
 
 
@@ -144,43 +146,6 @@ def test_prompt_gets_exactly_one_bos(backend):
     bos = backend.llm.token_bos()
     assert backend.tokenize("Hello")[:1] == [bos] and backend.tokenize("Hello").count(bos) == 1
     assert backend.tokenize("<bos>Hello").count(bos) == 1
-
-
-class _FakeVisionLlama:
-    """Stands in for a Llama with a vision chat handler: records the call it gets."""
-
-    def __init__(self, answer):
-        self.answer, self.calls = answer, []
-
-    def create_chat_completion(self, **kwargs):
-        self.calls.append(kwargs)
-        return {"choices": [{"message": {"content": self.answer}, "finish_reason": "stop"}],
-                "usage": {"prompt_tokens": 321, "completion_tokens": 12}}
-
-
-def test_vision_requests_reach_the_chat_handler_in_order(demo):
-    """The adapter for multimodal GGUFs (--mmproj). llama.cpp's own image path is not
-    exercised: no multimodal GGUF and projector can be installed here."""
-    _require("llama_cpp")
-    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
-
-    request = varied_requests(demo, 10, one_stage=True)[4]
-    labels = request.constraint.labels
-    fake = _FakeVisionLlama(f"Thought: t\nDistance: d\nNew Planning: p\nAction: {labels[-1]}")
-    backend = LlamaCppBackend(fake, "fake-vlm", 4096, multimodal=True)
-    completion = backend.complete(request)
-    assert parse_answer(completion.text, list(labels)).action == labels[-1]
-    assert (completion.tokens_in, completion.tokens_out) == (321, 12)
-    call = fake.calls[0]
-    system, user = call["messages"]
-    assert system == {"role": "system", "content": request.system}
-    parts = user["content"]
-    labels_sent = [p["text"] for p in parts if p["type"] == "text"][:-1]
-    assert labels_sent == [f"{label}:" for label, _ in request.images]
-    images = [p["image_url"]["url"] for p in parts if p["type"] == "image_url"]
-    assert len(images) == len(request.images) and all(u.startswith("data:image/jpeg;base64,") for u in images)
-    assert parts[-1] == {"type": "text", "text": request.user}
-    assert call["grammar"] is not None and call["max_tokens"] == request.constraint.token_budget(request.max_tokens)
 
 
 def test_text_only_model_refuses_images_and_unknown_vision_formats(backend, demo, tmp_path):

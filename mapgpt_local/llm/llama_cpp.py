@@ -6,6 +6,7 @@ import contextlib
 import os
 import time
 import warnings
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,49 @@ def vision_chat_handler(chat_format: str, projector: Path):
         return getattr(llama_chat_format, name)(clip_model_path=str(projector), verbose=False)
 
 
+def _load_projector(handler, llm, projector: Path, model: Path) -> None:
+    """Load the projector now rather than at the first image (the handler loads it
+    lazily), so a mismatched or corrupt file fails before any episode runs."""
+    init = getattr(handler, "_init_mtmd_context", None)
+    if init is None:  # a llama-cpp-python without it: the first image loads it
+        return
+    try:
+        with _quiet_stderr():
+            init(llm)
+    except ValueError as exc:
+        raise ModelError(f"llama.cpp could not load the projector {projector} for {model}: {exc} "
+                         "(is it this model's projector? its output size must equal the model's embedding size)") from None
+
+
+def _image_positions(handler, path: Path) -> int:
+    """Prompt positions the projector gives one image: tokenized (not encoded) by
+    the handler's mtmd context, wrapper tokens of models that use them included."""
+    import ctypes
+
+    import llama_cpp.mtmd_cpp as mtmd
+
+    data = path.read_bytes()
+    with _quiet_stderr():
+        bitmap = mtmd.mtmd_helper_bitmap_init_from_buf(
+            handler.mtmd_ctx, (ctypes.c_uint8 * len(data)).from_buffer(bytearray(data)), len(data), False)
+    if bitmap is None:
+        raise ModelError(f"llama.cpp could not decode the image {path}")
+    chunks = mtmd.mtmd_input_chunks_init()
+    try:
+        marker = mtmd.mtmd_default_marker()
+        text = mtmd.mtmd_input_text()
+        text.text, text.text_len, text.add_special, text.parse_special = marker, len(marker), False, True
+        with _quiet_stderr():
+            status = mtmd.mtmd_tokenize(handler.mtmd_ctx, chunks, ctypes.byref(text),
+                                        (mtmd.mtmd_bitmap_p_ctypes * 1)(bitmap), 1)
+        if status != 0:
+            raise ModelError(f"llama.cpp could not tokenize the image {path} (mtmd_tokenize returned {status})")
+        return int(mtmd.mtmd_helper_get_n_tokens(chunks))
+    finally:
+        mtmd.mtmd_input_chunks_free(chunks)
+        mtmd.mtmd_bitmap_free(bitmap)
+
+
 @dataclass
 class LlamaCppBackend:
     """One loaded GGUF model.
@@ -93,6 +137,7 @@ class LlamaCppBackend:
     name: str = "llama-cpp"
     _lltokenizer: object = field(default=None, init=False, repr=False)
     _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
+    _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance",
@@ -115,8 +160,14 @@ class LlamaCppBackend:
                             verbose=False, chat_handler=handler)
         except ValueError as exc:
             raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
-        return cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed,
-                   multimodal=handler is not None)
+        backend = cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed,
+                      multimodal=handler is not None)
+        if handler is not None:
+            _load_projector(handler, llm, projector, path)
+            # Free the projector while Python can still run the handler's cleanup;
+            # left to interpreter shutdown it fails writing to a closed stdout.
+            weakref.finalize(backend, llm.close)
+        return backend
 
     # -- text and tokens --------------------------------------------------
     def prompt_text(self, system: str, user: str) -> str:
@@ -137,6 +188,16 @@ class LlamaCppBackend:
 
     def count_tokens(self, text: str) -> int:
         return len(self.llm.tokenize(text.encode(), add_bos=False, special=True))
+
+    def count_image_tokens(self, images) -> int:
+        if not images:
+            return 0
+        if not self.multimodal:
+            raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
+        for _, path in images:
+            if str(path) not in self._image_tokens:
+                self._image_tokens[str(path)] = _image_positions(self.llm.chat_handler, Path(path))
+        return sum(self._image_tokens[str(path)] for _, path in images)
 
     def _logits(self) -> np.ndarray:
         import llama_cpp
@@ -256,20 +317,24 @@ class LlamaCppBackend:
         from llama_cpp import LlamaGrammar
 
         started = time.perf_counter()
-        content = []
-        for label, path in request.images:
-            data = base64.b64encode(Path(path).read_bytes()).decode()
-            content += [{"type": "text", "text": f"{label}:"},
-                        {"type": "image_url", "image_url": {"url": f"data:image/jpeg;base64,{data}"}}]
+        # Images first, then the text that names them in order: the Llava-family
+        # handlers render every image before any text whatever the content order.
+        content = [{"type": "image_url", "image_url": {"url": "data:image/jpeg;base64,"
+                                                        + base64.b64encode(Path(path).read_bytes()).decode()}}
+                   for _, path in request.images]
         content.append({"type": "text", "text": request.user})
         grammar = None
         if request.constraint is not None:
             grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
-        result = self.llm.create_chat_completion(
-            messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
-            grammar=grammar, max_tokens=request.token_budget(), temperature=request.temperature, seed=request.seed,
-            top_k=0, top_p=1.0, min_p=0.0, repeat_penalty=1.0,
-        )
+        with _quiet_stderr():  # mtmd logs every image it encodes
+            try:
+                result = self.llm.create_chat_completion(
+                    messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
+                    grammar=grammar, max_tokens=request.token_budget(), temperature=request.temperature, seed=request.seed,
+                    top_k=0, top_p=1.0, min_p=0.0, repeat_penalty=1.0,
+                )
+            except ValueError as exc:  # the handler's errors: prompt past n_ctx, undecodable image, ...
+                raise ModelError(f"{self.model} (multimodal): {exc}") from None
         choice, usage = result["choices"][0], result["usage"]
         return Completion(choice["message"]["content"] or "", usage["prompt_tokens"], usage["completion_tokens"],
                           time.perf_counter() - started, 0, None,

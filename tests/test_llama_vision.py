@@ -1,0 +1,146 @@
+"""The llama.cpp multimodal path (--mmproj): llama-cpp-python's vision chat handler
+on a tiny random-weight LLaVA-style GGUF pair written in the test (tests/tiny_gguf.py)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import pytest
+
+from mapgpt_local.errors import ModelError
+from mapgpt_local.llm.registry import ModelSpec
+from mapgpt_local.mapgpt import parse_answer
+from tests.helpers import varied_requests
+from tests.test_llama import _require
+
+pytestmark = pytest.mark.llama
+
+
+@pytest.fixture(scope="module")
+def tiny_llava(tmp_path_factory):
+    _require("llama_cpp")
+    _require("gguf")
+    from tests.tiny_gguf import build_llava_pair
+
+    return build_llava_pair(tmp_path_factory.mktemp("tiny-llava"))
+
+
+def llava_spec(model) -> ModelSpec:
+    return ModelSpec("tiny-llava", "llama-cpp", {"path": str(model)}, chat_format="llava-1-5", images=True)
+
+
+@pytest.fixture(scope="module")
+def vision_backend(tiny_llava):
+    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
+
+    model, projector = tiny_llava
+    return LlamaCppBackend.from_spec(llava_spec(model), n_ctx=4096, mmproj=projector)
+
+
+def short(request, **changes):
+    constraint = dataclasses.replace(request.constraint, thought_chars=40, planning_chars=30, distance_chars=10)
+    return dataclasses.replace(request, constraint=constraint, max_tokens=48, **changes)
+
+
+def test_constrained_answers_parse_through_the_image_path(vision_backend, demo):
+    """A byte-fallback vocabulary at high temperature: the hardest case for the
+    token budget (see grammars/README.md), text and JSON answers."""
+    requests = varied_requests(demo, 24, response_formats=("text", "json"), one_stage=True)
+    assert all(r.images for r in requests)
+    assert {r.constraint.response_format for r in requests} == {"text", "json"}
+    for i, request in enumerate(requests):
+        request = short(request, temperature=1.0 + (i % 4) * 0.5, seed=i)
+        completion = vision_backend.complete(request)
+        parsed = parse_answer(completion.text, list(request.constraint.labels), request.constraint.response_format)
+        assert parsed.error is None, completion.text
+        assert parsed.action in request.constraint.labels
+
+
+def test_every_image_is_encoded_into_prompt_tokens(vision_backend, demo):
+    """The projector turns a 28x28 image into 2x2 patch embeddings: four prompt
+    positions per image, so dropping images from the same text drops 4 tokens each."""
+    from tests.tiny_gguf import IMAGE_SIZE, PATCH_SIZE
+
+    per_image = (IMAGE_SIZE // PATCH_SIZE) ** 2
+    request = short(next(r for r in varied_requests(demo, 20, one_stage=True) if len(r.images) >= 3))
+    full = vision_backend.complete(request)
+    one = vision_backend.complete(dataclasses.replace(request, images=request.images[:1]))
+    assert full.tokens_in - one.tokens_in == per_image * (len(request.images) - 1)
+    # what the agent budgets the context with
+    assert vision_backend.count_image_tokens(request.images) == per_image * len(request.images)
+
+
+def test_images_change_the_answer(vision_backend, demo):
+    """Same short text, same seed, different pictures: the image embeddings reach
+    the logits (in a long prompt four image positions barely move a random model)."""
+    from mapgpt_local.decoding import AnswerConstraint
+    from mapgpt_local.llm.base import CompletionRequest
+
+    constraint = AnswerConstraint(labels=("A", "B"), thought_chars=30, planning_chars=20, distance_chars=8)
+    pictures = sorted((demo.root / "images").rglob("*.jpg"))[:6]
+    answers = {vision_backend.complete(CompletionRequest("s", "Which?", constraint, images=(("Image 1", p),),
+                                                         max_tokens=32, temperature=1.0, seed=7)).text
+               for p in pictures}
+    assert len(answers) > 1
+
+
+def test_one_stage_run_with_a_projector_from_the_command_line(tiny_llava, tmp_path):
+    from mapgpt_local.cli import main
+
+    model, projector = tiny_llava
+    out = tmp_path / "run"
+    assert main(["run", "--system", "one-stage", "--model", str(model), "--mmproj", str(projector),
+                 "--chat-format", "llava-1-5", "--limit", "2", "--output", str(out), "--quiet",
+                 "--thought-chars", "40", "--planning-chars", "30", "--temperature", "1.0"]) == 0
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["n"] == 2 and metrics["parse_failures"] == 0 and metrics["tokens_in_per_step"] > 0
+    logs = [json.loads(f.read_text()) for f in sorted((out / "episodes").glob("*.json"))]
+    assert len(logs) == 2 and all(step["images"] for log in logs for step in log["steps"])
+
+
+def test_a_projector_for_another_model_is_refused_at_load(tiny_llava, tmp_path, monkeypatch):
+    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
+    from tests import tiny_gguf
+
+    model, _ = tiny_llava
+    monkeypatch.setattr(tiny_gguf, "TEXT_EMBD", tiny_gguf.TEXT_EMBD * 2)
+    wrong = tiny_gguf.write_projector(tmp_path / "wider-mmproj.gguf")
+    with pytest.raises(ModelError, match="could not load the projector .*wider-mmproj.gguf"):
+        LlamaCppBackend.from_spec(llava_spec(model), n_ctx=1024, mmproj=wrong)
+
+
+class _FakeVisionLlama:
+    """Stands in for a Llama with a vision chat handler: records the call it gets."""
+
+    def __init__(self, answer):
+        self.answer, self.calls = answer, []
+
+    def create_chat_completion(self, **kwargs):
+        self.calls.append(kwargs)
+        return {"choices": [{"message": {"content": self.answer}, "finish_reason": "stop"}],
+                "usage": {"prompt_tokens": 321, "completion_tokens": 12}}
+
+
+def test_images_go_first_and_the_text_names_them_in_order(demo):
+    """Llava-family handlers render all images before any text, so the content is
+    images in order, then the step text, whose first line lists their labels."""
+    _require("llama_cpp")
+    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
+
+    request = varied_requests(demo, 10, one_stage=True)[4]
+    labels = request.constraint.labels
+    fake = _FakeVisionLlama(f"Thought: t\nDistance: d\nNew Planning: p\nAction: {labels[-1]}")
+    completion = LlamaCppBackend(fake, "fake-vlm", 4096, multimodal=True).complete(request)
+    assert parse_answer(completion.text, list(labels)).action == labels[-1]
+    assert (completion.tokens_in, completion.tokens_out) == (321, 12)
+    call = fake.calls[0]
+    system, user = call["messages"]
+    assert system == {"role": "system", "content": request.system}
+    *images, text = user["content"]
+    assert [p["type"] for p in images] == ["image_url"] * len(request.images)
+    assert all(p["image_url"]["url"].startswith("data:image/jpeg;base64,") for p in images)
+    assert text == {"type": "text", "text": request.user}
+    legend = ", ".join(label for label, _ in request.images)
+    assert request.user.splitlines()[0] == f"Images (attached in this order): {legend}"
+    assert call["grammar"] is not None and call["max_tokens"] == request.constraint.token_budget(request.max_tokens)
