@@ -63,3 +63,15 @@ def varied_requests(data, n: int, response_formats=("text",), one_stage=False, *
     chosen = requests[::step][:n]
     assert len(chosen) == n, f"only {len(requests)} requests gathered"
     return chosen
+
+
+def episode_requests(data, episode_id: str, **prompt):
+    """Every step request of one demo episode, in order (rule backend driving)."""
+    from mapgpt_local.llm.simple import RuleBackend
+
+    recorder = RecordingBackend(RuleBackend())
+    episode = next(e for e in load_episodes(data, "demo", "demo") if e.id == episode_id)
+    agent = demo_agent(data, [], **prompt)
+    agent.backend = recorder
+    run_episode(NavEnv(data.graphs), agent, episode)
+    return recorder.requests

@@ -69,9 +69,29 @@ def test_cached_and_fresh_logits_agree(text_backend, demo):
     a, b = varied_requests(demo, 50)[6:8]
     text_backend.complete(a)
     reused = text_backend.complete(b).text
-    text_backend._past = None
+    text_backend.reset_cache()
     fresh = text_backend.complete(b).text
     assert reused == fresh
+
+
+def test_sliding_window_cache_resumes_from_a_checkpoint(tmp_path, demo):
+    """Gemma 3's cache cannot be cut back; the backend keeps a copy of it after the
+    part of the prompt that steps share, and answers exactly as a fresh pass does."""
+    _require("torch", "transformers", "outlines")
+    from tests.helpers import episode_requests
+    from tests.tiny_models import build_sliding_window_model
+
+    backend = backend_for(build_sliding_window_model(tmp_path / "tiny_gemma3"))
+    requests = [dataclasses.replace(r, max_tokens=40, constraint=dataclasses.replace(
+        r.constraint, thought_chars=30, planning_chars=20, distance_chars=8)) for r in episode_requests(demo, "1_0")[:4]]
+    reused = [backend.complete(r) for r in requests]
+    assert backend._uncroppable  # the crop really failed: this is the checkpoint path
+    assert reused[0].cached_tokens == reused[1].cached_tokens == 0
+    assert all(c.cached_tokens > 0 for c in reused[2:])
+    assert all(c.cached_tokens < c.tokens_in for c in reused)
+    for request, answer in zip(requests, reused):
+        fresh = backend_for(backend.model).complete(request)
+        assert fresh.text == answer.text and fresh.cached_tokens == 0
 
 
 def test_unconstrained_generation(text_backend, demo):

@@ -47,6 +47,24 @@ def build_text_model(folder: Path) -> Path:
     return folder
 
 
+def build_sliding_window_model(folder: Path) -> Path:
+    """A tiny Gemma 3 text model: three sliding-window layers (window 16) and one
+    full layer, so its KV cache cannot be cut back once a prompt passes the window."""
+    import torch
+    from transformers import Gemma3ForCausalLM, Gemma3TextConfig
+
+    folder.mkdir(parents=True, exist_ok=True)
+    tok = build_tokenizer(folder)
+    torch.manual_seed(0)
+    config = Gemma3TextConfig(vocab_size=len(tok), hidden_size=32, intermediate_size=64, num_hidden_layers=4,
+                              num_attention_heads=2, num_key_value_heads=1, head_dim=16, sliding_window=16,
+                              layer_types=["sliding_attention"] * 3 + ["full_attention"],
+                              max_position_embeddings=4096, bos_token_id=tok.bos_token_id,
+                              eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id)
+    Gemma3ForCausalLM(config).save_pretrained(folder)
+    return folder
+
+
 def build_vision_model(folder: Path) -> Path:
     """A tiny LLaVA (CLIP vision tower + Llama text model) with its processor."""
     import torch

@@ -3,6 +3,7 @@ constrained with outlines (regex / JSON schema), with KV prefix reuse."""
 
 from __future__ import annotations
 
+import copy
 import json
 import re
 import time
@@ -74,6 +75,9 @@ class TransformersBackend:
     _indexes: dict = field(default_factory=dict, init=False, repr=False)
     _held: list[int] = field(default_factory=list, init=False, repr=False)
     _past: object = field(default=None, init=False, repr=False)
+    _uncroppable: bool = field(default=False, init=False, repr=False)
+    _checkpoint: tuple | None = field(default=None, init=False, repr=False)
+    _last_prompt: list[int] = field(default_factory=list, init=False, repr=False)
     _cache_kwarg: str | None = field(default=None, init=False, repr=False)
     _enders: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
@@ -153,10 +157,16 @@ class TransformersBackend:
             self._token_texts = token_texts(self.tokenizer)
         return self._token_texts
 
-    def _guide_for(self, request: CompletionRequest):
-        from outlines_core import Guide, Index
+    def reset_cache(self) -> None:
+        """Forget every cached prompt state: the next prompt is evaluated from scratch."""
+        self._past, self._checkpoint, self._held, self._last_prompt = None, None, [], []
 
-        c = request.constraint
+    def compile_constraint(self, c):
+        """The outlines-core index for this answer shape and option set, built on first
+        use (about 0.4 s over Gemma's 262k-token vocabulary) and kept: options are
+        lettered in order, so a run meets only a few dozen distinct sets."""
+        from outlines_core import Index
+
         if self._vocabulary is None:
             from outlines_core import Vocabulary
 
@@ -176,7 +186,12 @@ class TransformersBackend:
                 self._indexes[regex] = Index(regex, self._vocabulary)
             except ValueError as exc:
                 raise ModelError(f"model {self.model} cannot follow the answer grammar: {exc}") from None
-        return Guide(self._indexes[regex])
+        return self._indexes[regex]
+
+    def _guide_for(self, request: CompletionRequest):
+        from outlines_core import Guide
+
+        return Guide(self.compile_constraint(request.constraint))
 
     # -- generation --------------------------------------------------------
     def _inputs(self, request: CompletionRequest):
@@ -204,24 +219,51 @@ class TransformersBackend:
         return out.logits[0, -1]
 
     def _prefill(self, inputs):
-        """First forward pass; text prompts reuse the held KV cache's common prefix."""
+        """First forward pass; text prompts reuse what a KV cache already holds.
+
+        Caches that can be cut back (most) are cropped to the common prefix. Those
+        that cannot (Gemma 3's sliding-window layers keep only the last window) get
+        a checkpoint instead: the prompt is evaluated in two parts, split where it
+        stops agreeing with the previous prompt (the task description and
+        instruction, within an episode), and a copy of the cache after the first
+        part is kept for the next prompt that starts the same way.
+        """
         ids = inputs["input_ids"][0].tolist()
         prefix = reusable_prefix(self._held, ids, self.context_size)
-        if self._past is None or "pixel_values" in inputs:
-            prefix = 0
+        extra = {k: v for k, v in inputs.items() if k not in ("input_ids", "attention_mask")}
+        start = 0 if "pixel_values" in inputs else self._resume(ids, prefix)
+        if start == 0:
+            self._past = None
+        if self._uncroppable and not extra:
+            split = reusable_prefix(self._last_prompt, ids, self.context_size)
+            if split > start:
+                self._forward(inputs["input_ids"][:, start:split])
+                self._checkpoint = (ids[:split], copy.deepcopy(self._past))
+                start, cached = split, start
+            else:
+                cached = start
         else:
+            cached = start
+        logits = self._forward(inputs["input_ids"][:, start:], **extra)
+        self._held, self._last_prompt = ids, ids
+        return logits, cached, len(ids)
+
+    def _resume(self, ids: list[int], prefix: int) -> int:
+        """Leave in ``self._past`` a cache holding the first N tokens of ``ids``; returns N."""
+        if self._past is not None and not self._uncroppable:
             surplus = self._past.get_seq_length() - prefix
             try:
                 if surplus > 0:
                     self._past.crop(-surplus)  # a negative crop removes tokens, in transformers 4 and 5
+                return prefix
             except (ValueError, RuntimeError, NotImplementedError, AttributeError):
-                prefix = 0  # e.g. sliding-window layers that cannot be cut back
-        if prefix == 0:
-            self._past = None
-        extra = {k: v for k, v in inputs.items() if k not in ("input_ids", "attention_mask")}
-        logits = self._forward(inputs["input_ids"][:, prefix:], **extra)
-        self._held = ids
-        return logits, prefix, len(ids)
+                self._uncroppable = True
+        if self._checkpoint is not None:
+            held, cache = self._checkpoint
+            if len(held) < len(ids) and ids[: len(held)] == held:
+                self._past = copy.deepcopy(cache)
+                return len(held)
+        return 0
 
     def complete(self, request: CompletionRequest) -> Completion:
         torch, _ = _import_stack()
