@@ -4,7 +4,8 @@
 
 For each available backend it prints prompt tokens/s (fresh, nothing cached),
 generation tokens/s unconstrained and constrained (llguidance; for llama.cpp also
-its own GBNF sampler), the constrained/unconstrained ratio, the share of prompt
+its own GBNF sampler; transformers: outlines-core, after the one-off index build
+reported as grammar_compile_s), the constrained/unconstrained ratio, the share of prompt
 tokens served from the KV cache, and seconds per agent step and per episode of a
 MapGPT run on the demo episodes. Ends with one JSON line per backend holding at
 least ``backend, model, prompt_tps, unconstrained_tps, constrained_tps``.
@@ -54,10 +55,17 @@ def prompt_tps(backend, requests) -> float:
 
 
 def reset_cache(backend) -> None:
-    if hasattr(backend, "llm"):
-        backend.llm.n_tokens = 0
-    else:
-        backend._past = None
+    backend.reset_cache()
+
+
+def compile_seconds(backend, requests) -> float:
+    """Mean seconds to compile each distinct constraint once (kept for the rest of a
+    run, so the generation figures below are measured with it compiled)."""
+    distinct = {r.constraint: r for r in requests}
+    started = time.perf_counter()
+    for constraint in distinct:
+        backend.compile_constraint(constraint)
+    return (time.perf_counter() - started) / len(distinct)
 
 
 def agent_figures(backend, data, episodes: int, thought: int, planning: int) -> dict:
@@ -81,6 +89,7 @@ def bench(backend, label: str, args, data) -> dict:
     free = [dataclasses.replace(r, constraint=None, max_tokens=args.free_tokens) for r in bounded]
     result = {"backend": backend.name, "model": label}
     result["prompt_tps"] = prompt_tps(backend, requests[:3])
+    result["grammar_compile_s"] = compile_seconds(backend, bounded)
     result["unconstrained_tps"] = generation_tps(backend, free)
     result["constrained_tps"] = generation_tps(backend, bounded)
     if backend.name == "llama-cpp":

@@ -214,7 +214,16 @@ class LlamaCppBackend:
             out[label] = self._letter_tokens[label]
         return out
 
+    def reset_cache(self) -> None:
+        """Forget the evaluated prompt: the next one is evaluated from scratch."""
+        self.llm.n_tokens = 0
+
     def _matcher(self, request: CompletionRequest):
+        return self.compile_constraint(request.constraint)
+
+    def compile_constraint(self, constraint):
+        """An llguidance matcher for this answer shape and option set (cheap: the
+        token masks are computed lazily while decoding)."""
         import llama_cpp
         import llguidance
         import llguidance.llamacpp
@@ -224,7 +233,7 @@ class LlamaCppBackend:
             with warnings.catch_warnings():  # it calls a deprecated alias once per vocabulary entry
                 warnings.simplefilter("ignore", DeprecationWarning)
                 self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(vocab)
-        matcher = llguidance.LLMatcher(self._lltokenizer, render_lark(request.constraint, self.grammar_dir))
+        matcher = llguidance.LLMatcher(self._lltokenizer, render_lark(constraint, self.grammar_dir))
         if matcher.is_error():
             raise ModelError(f"llguidance rejected the answer grammar: {matcher.get_error()}")
         return matcher
