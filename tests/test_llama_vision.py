@@ -110,6 +110,14 @@ def test_a_projector_for_another_model_is_refused_at_load(tiny_llava, tmp_path, 
         LlamaCppBackend.from_spec(llava_spec(model), n_ctx=1024, mmproj=wrong)
 
 
+def test_action_scores_are_refused_rather_than_left_empty(tiny_llava):
+    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
+
+    model, projector = tiny_llava
+    with pytest.raises(ModelError, match="--action-scores is not available with a projector"):
+        LlamaCppBackend.from_spec(llava_spec(model), n_ctx=1024, mmproj=projector, action_scores=True)
+
+
 class _FakeVisionLlama:
     """Stands in for a Llama with a vision chat handler: records the call it gets."""
 

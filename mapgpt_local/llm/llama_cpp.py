@@ -152,6 +152,9 @@ class LlamaCppBackend:
         handler = None
         if projector is not None:
             check_gguf(projector)
+            if action_scores:
+                raise ModelError("--action-scores is not available with a projector (--mmproj): llama-cpp-python's "
+                                 "vision chat handler runs its own sampling loop, which exposes no logits")
             handler = vision_chat_handler(spec.chat_format, projector)
         n_ctx = n_ctx or spec.context_size
         try:
