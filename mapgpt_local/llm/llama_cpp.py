@@ -75,8 +75,11 @@ def _load_projector(handler, llm, projector: Path, model: Path) -> None:
     """Load the projector now rather than at the first image (the handler loads it
     lazily), so a mismatched or corrupt file fails before any episode runs."""
     init = getattr(handler, "_init_mtmd_context", None)
-    if init is None:  # a llama-cpp-python without it: the first image loads it
-        return
+    if init is None:
+        import llama_cpp
+
+        raise ModelError(f"llama-cpp-python {llama_cpp.__version__} has vision handlers without libmtmd; "
+                         "the multimodal path needs one that has it (0.3.36 is tested)")
     try:
         with _quiet_stderr():
             init(llm)
