@@ -110,12 +110,18 @@ def test_a_projector_for_another_model_is_refused_at_load(tiny_llava, tmp_path, 
         LlamaCppBackend.from_spec(llava_spec(model), n_ctx=1024, mmproj=wrong)
 
 
-def test_action_scores_are_refused_rather_than_left_empty(tiny_llava):
-    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
-
-    model, projector = tiny_llava
-    with pytest.raises(ModelError, match="--action-scores is not available with a projector"):
-        LlamaCppBackend.from_spec(llava_spec(model), n_ctx=1024, mmproj=projector, action_scores=True)
+@pytest.mark.parametrize("engine", ["llguidance", "gbnf"])
+def test_action_scores_and_both_grammar_engines_on_the_image_path(vision_backend, demo, engine):
+    """The handler owns the sampling loop; a logits processor sees the raw logits
+    (scores) and applies the llguidance mask, or the GBNF sampler constrains."""
+    backend = dataclasses.replace(vision_backend, grammar_engine=engine, action_scores=True)
+    for i, request in enumerate(varied_requests(demo, 6, response_formats=("text", "json"), one_stage=True)):
+        request = short(request, temperature=1.5, seed=i)
+        completion = backend.complete(request)
+        parsed = parse_answer(completion.text, list(request.constraint.labels), request.constraint.response_format)
+        assert parsed.ok and parsed.action in request.constraint.labels, completion.text
+        scores = completion.option_scores
+        assert set(scores) == set(request.constraint.labels) and sum(scores.values()) == pytest.approx(1.0)
 
 
 class _FakeVisionLlama:
@@ -139,7 +145,8 @@ def test_images_go_first_and_the_text_names_them_in_order(demo):
     request = varied_requests(demo, 10, one_stage=True)[4]
     labels = request.constraint.labels
     fake = _FakeVisionLlama(f"Thought: t\nDistance: d\nNew Planning: p\nAction: {labels[-1]}")
-    completion = LlamaCppBackend(fake, "fake-vlm", 4096, multimodal=True).complete(request)
+    # the GBNF engine: the llguidance one needs a real vocabulary (tested above)
+    completion = LlamaCppBackend(fake, "fake-vlm", 4096, grammar_engine="gbnf", multimodal=True).complete(request)
     assert parse_answer(completion.text, list(labels)).action == labels[-1]
     assert (completion.tokens_in, completion.tokens_out) == (321, 12)
     call = fake.calls[0]
@@ -151,4 +158,5 @@ def test_images_go_first_and_the_text_names_them_in_order(demo):
     assert text == {"type": "text", "text": request.user}
     legend = ", ".join(label for label, _ in request.images)
     assert request.user.splitlines()[0] == f"Images (attached in this order): {legend}"
-    assert call["grammar"] is not None and call["max_tokens"] == request.constraint.token_budget(request.max_tokens)
+    assert call["grammar"] is not None and call["logits_processor"] is None
+    assert call["max_tokens"] == request.constraint.token_budget(request.max_tokens)

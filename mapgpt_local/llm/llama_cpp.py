@@ -117,6 +117,36 @@ def _image_positions(handler, path: Path) -> int:
         mtmd.mtmd_bitmap_free(bitmap)
 
 
+class _GuidedLogits:
+    """A llama-cpp-python logits processor for a sampling loop we do not own (the
+    vision chat handler's): it follows the generated tokens, records the option
+    letters' probabilities at ``Action:`` from the raw logits, and masks the logits
+    with an llguidance matcher."""
+
+    def __init__(self, llm, matcher, letters: dict[str, int]):
+        self.llm, self.matcher, self.letters = llm, matcher, letters
+        self.prompt_length: int | None = None
+        self.generated: list[int] = []
+        self.text = b""
+        self.scores: dict[str, float] | None = None
+
+    def __call__(self, input_ids: np.ndarray, logits: np.ndarray) -> np.ndarray:
+        if self.prompt_length is None:
+            self.prompt_length = len(input_ids)
+        new = [int(t) for t in input_ids[self.prompt_length + len(self.generated):]]
+        if new:
+            if self.matcher is not None and not self.matcher.consume_tokens(new):
+                raise ModelError(f"llguidance refused the sampled tokens {new}: {self.matcher.get_error()}")
+            self.generated += new
+            self.text += self.llm.detokenize(new)
+        logits = np.array(logits, dtype=np.float32)
+        if self.letters and self.scores is None and at_action_slot(self.text.decode(errors="ignore")):
+            self.scores = option_probabilities(logits, self.letters)
+        if self.matcher is not None:
+            apply_bitmask(logits, self.matcher.compute_bitmask())
+        return logits
+
+
 @dataclass
 class LlamaCppBackend:
     """One loaded GGUF model.
@@ -155,9 +185,6 @@ class LlamaCppBackend:
         handler = None
         if projector is not None:
             check_gguf(projector)
-            if action_scores:
-                raise ModelError("--action-scores is not available with a projector (--mmproj): llama-cpp-python's "
-                                 "vision chat handler runs its own sampling loop, which exposes no logits")
             handler = vision_chat_handler(spec.chat_format, projector)
         n_ctx = n_ctx or spec.context_size
         try:
@@ -325,8 +352,9 @@ class LlamaCppBackend:
         return out, scores, "length"
 
     def _complete_vision(self, request: CompletionRequest) -> Completion:
-        """Images through llama-cpp-python's vision chat handler; the constraint uses
-        llama.cpp's GBNF sampler (the handler owns the sampling loop)."""
+        """Images through llama-cpp-python's vision chat handler, which owns the
+        sampling loop: the constraint and the action scores ride along as a logits
+        processor (llguidance), or the constraint goes to llama.cpp's GBNF sampler."""
         import base64
 
         from llama_cpp import LlamaGrammar
@@ -339,20 +367,27 @@ class LlamaCppBackend:
                    for _, path in request.images]
         content.append({"type": "text", "text": request.user})
         grammar = None
+        matcher = None
         if request.constraint is not None:
-            grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+            if self.grammar_engine == "gbnf":
+                grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+            else:
+                matcher = self.compile_constraint(request.constraint)
+        letters = self._letter_token_ids(request.option_labels) if self.action_scores and request.option_labels else {}
+        guide = _GuidedLogits(self.llm, matcher, letters) if matcher is not None or letters else None
         with _quiet_stderr():  # mtmd logs every image it encodes
             try:
                 result = self.llm.create_chat_completion(
                     messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
-                    grammar=grammar, max_tokens=request.token_budget(), temperature=request.temperature, seed=request.seed,
-                    top_k=0, top_p=1.0, min_p=0.0, repeat_penalty=1.0,
+                    grammar=grammar, logits_processor=[guide] if guide else None, max_tokens=request.token_budget(),
+                    temperature=request.temperature, seed=request.seed, top_k=0, top_p=1.0, min_p=0.0,
+                    repeat_penalty=1.0,
                 )
             except ValueError as exc:  # the handler's errors: prompt past n_ctx, undecodable image, ...
                 raise ModelError(f"{self.model} (multimodal): {exc}") from None
         choice, usage = result["choices"][0], result["usage"]
         return Completion(choice["message"]["content"] or "", usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, 0, None,
+                          time.perf_counter() - started, 0, guide.scores if guide else None,
                           "stop" if choice["finish_reason"] == "stop" else "length")
 
     def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float, cached: int,
