@@ -10,6 +10,7 @@ model's embedding space, then generation.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +27,18 @@ CLIP_MEAN = [0.48145466, 0.4578275, 0.40821073]
 CLIP_STD = [0.26862954, 0.26130258, 0.27577711]
 
 
-def vocabulary() -> tuple[list[str], list[float], list[int]]:
+@dataclass(frozen=True)
+class Vocabulary:
+    tokens: list[str]
+    scores: list[float]
+    types: list[int]
+    bos: int = 1
+    eos: int = 2
+    unk: int = 0
+    add_space_prefix: bool = True
+
+
+def byte_fallback_vocabulary() -> Vocabulary:
     """Special tokens, the 256 byte tokens, "▁" and printable ASCII, a few merges."""
     from gguf import TokenType
 
@@ -40,18 +52,33 @@ def vocabulary() -> tuple[list[str], list[float], list[int]]:
     types += [TokenType.NORMAL] * len(pieces)
     # SentencePiece merges by score: longer pieces first.
     scores = [0.0] * (3 + 256) + [float(len(p)) - 10.0 for p in pieces]
-    return tokens, scores, [int(t) for t in types]
+    return Vocabulary(tokens, scores, [int(t) for t in types])
+
+
+def vocabulary_of(gguf_path: Path) -> Vocabulary:
+    """The SentencePiece vocabulary of an existing GGUF (e.g. Gemma 3's 262k tokens),
+    for stand-ins whose constraint cost should be realistic."""
+    from gguf import GGUFReader
+
+    fields = GGUFReader(gguf_path).fields
+    get = lambda key: fields[key].contents()  # noqa: E731
+    if get("tokenizer.ggml.model") != "llama":
+        raise ValueError(f"{gguf_path}: only SentencePiece ('llama') vocabularies are supported here")
+    return Vocabulary(get("tokenizer.ggml.tokens"), get("tokenizer.ggml.scores"), get("tokenizer.ggml.token_type"),
+                      get("tokenizer.ggml.bos_token_id"), get("tokenizer.ggml.eos_token_id"),
+                      get("tokenizer.ggml.unknown_token_id"), bool(get("tokenizer.ggml.add_space_prefix")))
 
 
 def _normal(rng, *shape, scale=0.05) -> np.ndarray:
     return (rng.standard_normal(shape) * scale).astype(np.float32)
 
 
-def write_text_model(path: Path, seed: int = 0) -> Path:
+def write_text_model(path: Path, seed: int = 0, vocab: Vocabulary | None = None) -> Path:
     import gguf
 
     rng = np.random.default_rng(seed)
-    tokens, scores, types = vocabulary()
+    vocab = vocab or byte_fallback_vocabulary()
+    tokens = vocab.tokens
     w = gguf.GGUFWriter(path, arch="llama")
     w.add_name("tiny-llava-text")
     w.add_context_length(2048)
@@ -65,16 +92,18 @@ def write_text_model(path: Path, seed: int = 0) -> Path:
     w.add_vocab_size(len(tokens))
     w.add_tokenizer_model("llama")
     w.add_token_list(tokens)
-    w.add_token_scores(scores)
-    w.add_token_types(types)
-    w.add_unk_token_id(0)
-    w.add_bos_token_id(1)
-    w.add_eos_token_id(2)
+    w.add_token_scores(vocab.scores)
+    w.add_token_types(vocab.types)
+    w.add_unk_token_id(vocab.unk)
+    w.add_bos_token_id(vocab.bos)
+    w.add_eos_token_id(vocab.eos)
     w.add_add_bos_token(True)
+    w.add_add_space_prefix(vocab.add_space_prefix)
     # numpy shapes are (out, in), as in PyTorch; gguf writes them reversed, as ggml wants.
-    w.add_tensor("token_embd.weight", _normal(rng, len(tokens), TEXT_EMBD, scale=0.5))
+    # float16 keeps a 262k-token stand-in at 67 MB
+    w.add_tensor("token_embd.weight", _normal(rng, len(tokens), TEXT_EMBD, scale=0.5).astype(np.float16))
     w.add_tensor("output_norm.weight", np.ones(TEXT_EMBD, np.float32))
-    w.add_tensor("output.weight", _normal(rng, len(tokens), TEXT_EMBD, scale=0.5))
+    w.add_tensor("output.weight", _normal(rng, len(tokens), TEXT_EMBD, scale=0.5).astype(np.float16))
     for i in range(2):
         for name in ("attn_q", "attn_k", "attn_v", "attn_output"):
             w.add_tensor(f"blk.{i}.{name}.weight", _normal(rng, TEXT_EMBD, TEXT_EMBD))
@@ -141,6 +170,6 @@ def _finish(writer) -> None:
     writer.close()
 
 
-def build_llava_pair(folder: Path) -> tuple[Path, Path]:
+def build_llava_pair(folder: Path, vocab: Vocabulary | None = None) -> tuple[Path, Path]:
     folder.mkdir(parents=True, exist_ok=True)
-    return write_text_model(folder / "tiny-llava.gguf"), write_projector(folder / "tiny-llava-mmproj.gguf")
+    return write_text_model(folder / "tiny-llava.gguf", vocab=vocab), write_projector(folder / "tiny-llava-mmproj.gguf")

@@ -121,7 +121,9 @@ class _GuidedLogits:
     """A llama-cpp-python logits processor for a sampling loop we do not own (the
     vision chat handler's): it follows the generated tokens, records the option
     letters' probabilities at ``Action:`` from the raw logits, and masks the logits
-    with an llguidance matcher."""
+    with an llguidance matcher. (Sampling here ourselves, to compute the mask only
+    on rejection as ``_decode`` does, measured no faster: 32.0 vs 31.7 tokens/s on
+    Gemma 3 270M, against 36.5 unconstrained.)"""
 
     def __init__(self, llm, matcher, letters: dict[str, int]):
         self.llm, self.matcher, self.letters = llm, matcher, letters
