@@ -7,9 +7,9 @@ tests/tiny_gguf.py with Gemma 3's 262k-token vocabulary (read from the default
 model's GGUF), so the constraint costs what it costs on a real vocabulary while
 the model itself costs next to nothing: the figures are the constraint's own
 milliseconds per token, to add to a real model's. For each engine (none,
-llguidance as a logits processor, llama.cpp's GBNF sampler) it prints generation
-tokens/s and ms per token, the prompt (images included) excluded, and ends with
-one JSON line.
+llguidance, llama.cpp's GBNF sampler) it prints generation tokens/s and ms per
+token, the prompt (images included) excluded, the share of prompt positions
+served from the KV cache, and ends with one JSON line.
 """
 
 from __future__ import annotations
@@ -38,13 +38,13 @@ def stand_in(folder: Path) -> tuple[Path, Path]:
     return build_llava_pair(folder, vocab=vocabulary_of(gemma))
 
 
-def generation_rate(backend, requests, prefill: list[float]) -> tuple[float, float]:
-    """Tokens/s and ms/token of generation: each call's time less its prompt's."""
+def generation_rate(backend, requests) -> tuple[float, float]:
+    """Tokens/s and ms/token of generation, the prompt's evaluation excluded."""
     tokens = seconds = 0.0
-    for request, before in zip(requests, prefill):
+    for request in requests:
         completion = backend.complete(request)
         tokens += completion.tokens_out
-        seconds += max(completion.seconds - before, 0.0)
+        seconds += completion.seconds - completion.prefill_seconds
     return tokens / seconds, 1000 * seconds / tokens
 
 
@@ -66,13 +66,14 @@ def main() -> int:
         requests = [dataclasses.replace(r, temperature=1.0, seed=i, constraint=dataclasses.replace(
                         r.constraint, thought_chars=120, planning_chars=80, distance_chars=20))
                     for i, r in enumerate(varied_requests(DataDir(demo_data_dir()), args.prompts, one_stage=True))]
-        prefill = [backend.complete(dataclasses.replace(r, constraint=None, max_tokens=1)).seconds for r in requests]
+        prompts = [backend.complete(dataclasses.replace(r, constraint=None, max_tokens=1)) for r in requests]
         budget = max(r.constraint.token_budget(r.max_tokens) for r in requests)
         free = [dataclasses.replace(r, constraint=None, max_tokens=budget // 2) for r in requests]
-        result = {"model": spec.name, "prompt_seconds": statistics.median(prefill)}
-        result["unconstrained_tps"], result["unconstrained_ms"] = generation_rate(backend, free, prefill)
+        result = {"model": spec.name, "prompt_seconds": statistics.median(c.prefill_seconds for c in prompts),
+                  "cached_prompt_share": sum(c.cached_tokens for c in prompts) / sum(c.tokens_in for c in prompts)}
+        result["unconstrained_tps"], result["unconstrained_ms"] = generation_rate(backend, free)
         for engine in ("llguidance", "gbnf"):
-            tps, ms = generation_rate(dataclasses.replace(backend, grammar_engine=engine), requests, prefill)
+            tps, ms = generation_rate(dataclasses.replace(backend, grammar_engine=engine), requests)
             result[f"{engine}_tps"], result[f"{engine}_ms"] = tps, ms
         for engine in ("llguidance", "gbnf"):
             result[f"{engine}_overhead_ms"] = result[f"{engine}_ms"] - result["unconstrained_ms"]

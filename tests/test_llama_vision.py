@@ -1,5 +1,6 @@
-"""The llama.cpp multimodal path (--mmproj): llama-cpp-python's vision chat handler
-on a tiny random-weight LLaVA-style GGUF pair written in the test (tests/tiny_gguf.py)."""
+"""The llama.cpp multimodal path (--mmproj): the vision chat handler's template and
+projector, our evaluation and sampling loop, on a tiny random-weight LLaVA-style
+GGUF pair written in the test (tests/tiny_gguf.py)."""
 
 from __future__ import annotations
 
@@ -111,52 +112,51 @@ def test_a_projector_for_another_model_is_refused_at_load(tiny_llava, tmp_path, 
 
 
 @pytest.mark.parametrize("engine", ["llguidance", "gbnf"])
-def test_action_scores_and_both_grammar_engines_on_the_image_path(vision_backend, demo, engine):
-    """The handler owns the sampling loop; a logits processor sees the raw logits
-    (scores) and applies the llguidance mask, or the GBNF sampler constrains."""
+def test_both_grammar_engines_and_action_scores_on_the_image_path(vision_backend, demo, engine):
     backend = dataclasses.replace(vision_backend, grammar_engine=engine, action_scores=True)
     for i, request in enumerate(varied_requests(demo, 6, response_formats=("text", "json"), one_stage=True)):
         request = short(request, temperature=1.5, seed=i)
         completion = backend.complete(request)
-        parsed = parse_answer(completion.text, list(request.constraint.labels), request.constraint.response_format)
-        assert parsed.ok and parsed.action in request.constraint.labels, completion.text
-        scores = completion.option_scores
-        assert set(scores) == set(request.constraint.labels) and sum(scores.values()) == pytest.approx(1.0)
+        labels = request.constraint.labels
+        parsed = parse_answer(completion.text, list(labels), request.constraint.response_format)
+        assert parsed.ok and parsed.action in labels, completion.text
+        if engine == "llguidance":  # llama.cpp's GBNF sampler owns its loop: no scores (as on the text path)
+            scores = completion.option_scores
+            assert set(scores) == set(labels) and sum(scores.values()) == pytest.approx(1.0)
+    # this vocabulary adds a space prefix: "A" alone tokenizes as "\u2581", "A"; the scores need the bare letters
+    ids = backend._letter_token_ids("ABCD")
+    assert len(set(ids.values())) == 4 and all(backend.llm.detokenize([t]) == l.encode() for l, t in ids.items())
 
 
-class _FakeVisionLlama:
-    """Stands in for a Llama with a vision chat handler: records the call it gets."""
+def test_task_description_is_reused_across_steps_with_images(vision_backend, demo):
+    """The text before the first image is the same every step: evaluated once,
+    and the answer is the one a fresh evaluation gives."""
+    from tests.helpers import episode_requests
 
-    def __init__(self, answer):
-        self.answer, self.calls = answer, []
+    steps = [short(r) for r in episode_requests(demo, "1_0", one_stage=True)[:3]]
+    vision_backend.reset_cache()
+    answers = [vision_backend.complete(r) for r in steps]
+    assert answers[0].cached_tokens == 0
+    assert all(0 < a.cached_tokens < a.tokens_in for a in answers[1:])
+    system_tokens = vision_backend.count_tokens(steps[0].system)
+    assert all(a.cached_tokens >= system_tokens for a in answers[1:])
+    for request, answer in zip(steps[1:], answers[1:]):
+        vision_backend.reset_cache()
+        assert vision_backend.complete(request).text == answer.text
 
-    def create_chat_completion(self, **kwargs):
-        self.calls.append(kwargs)
-        return {"choices": [{"message": {"content": self.answer}, "finish_reason": "stop"}],
-                "usage": {"prompt_tokens": 321, "completion_tokens": 12}}
 
+def test_images_go_first_and_the_text_names_them_in_order(vision_backend, demo):
+    """Llava-family templates put all images before any text, so the images come
+    first, in order, and the step text's first line lists their labels; each image
+    fills its projector positions in the evaluated prompt."""
+    from mapgpt_local.llm.llama_cpp import IMAGE_POSITION, handler_prompt
 
-def test_images_go_first_and_the_text_names_them_in_order(demo):
-    """Llava-family handlers render all images before any text, so the content is
-    images in order, then the step text, whose first line lists their labels."""
-    _require("llama_cpp")
-    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
-
-    request = varied_requests(demo, 10, one_stage=True)[4]
-    labels = request.constraint.labels
-    fake = _FakeVisionLlama(f"Thought: t\nDistance: d\nNew Planning: p\nAction: {labels[-1]}")
-    # the GBNF engine: the llguidance one needs a real vocabulary (tested above)
-    completion = LlamaCppBackend(fake, "fake-vlm", 4096, grammar_engine="gbnf", multimodal=True).complete(request)
-    assert parse_answer(completion.text, list(labels)).action == labels[-1]
-    assert (completion.tokens_in, completion.tokens_out) == (321, 12)
-    call = fake.calls[0]
-    system, user = call["messages"]
-    assert system == {"role": "system", "content": request.system}
-    *images, text = user["content"]
-    assert [p["type"] for p in images] == ["image_url"] * len(request.images)
-    assert all(p["image_url"]["url"].startswith("data:image/jpeg;base64,") for p in images)
-    assert text == {"type": "text", "text": request.user}
+    request = short(next(r for r in varied_requests(demo, 20, one_stage=True) if len(r.images) >= 3))
+    text = handler_prompt(vision_backend.llm.chat_handler, request.system, request.user, len(request.images))
+    marker = "<__media__>"
+    assert text.count(marker) == len(request.images)
+    assert text.index(request.system) < text.index(marker) and text.rindex(marker) < text.index(request.user)
     legend = ", ".join(label for label, _ in request.images)
     assert request.user.splitlines()[0] == f"Images (attached in this order): {legend}"
-    assert call["grammar"] is not None and call["logits_processor"] is None
-    assert call["max_tokens"] == request.constraint.token_budget(request.max_tokens)
+    tokens, _ = vision_backend._prefill_with_images(request)
+    assert tokens.count(IMAGE_POSITION) == vision_backend.count_image_tokens(request.images)

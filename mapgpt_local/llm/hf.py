@@ -132,7 +132,14 @@ class TransformersBackend:
         return total
 
     def _letter_token_ids(self, labels) -> dict[str, int]:
-        return {l: self.tokenizer(l, add_special_tokens=False)["input_ids"][0] for l in labels}
+        """The token that is exactly each letter (what follows ``Action: ``), looked up
+        by its text: tokenizing the bare letter gives "▁A" in SentencePiece
+        vocabularies that add a space prefix."""
+        texts = self._texts()
+        missing = [l for l in labels if not texts.get(l)]
+        if missing:
+            raise ModelError(f"{self.model} has no token for the option letters {missing}: action scores need one")
+        return {l: texts[l][0] for l in labels}
 
     def _field_enders(self, text: str, constraint) -> np.ndarray | None:
         """Past a free-text field's character bound, the tokens that end the field

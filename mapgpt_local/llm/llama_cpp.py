@@ -88,65 +88,71 @@ def _load_projector(handler, llm, projector: Path, model: Path) -> None:
                          "(is it this model's projector? its output size must equal the model's embedding size)") from None
 
 
-def _image_positions(handler, path: Path) -> int:
-    """Prompt positions the projector gives one image: tokenized (not encoded) by
-    the handler's mtmd context, wrapper tokens of models that use them included."""
+IMAGE_POSITION = -1  # what input_ids hold where an image was evaluated: never a token, so never a reusable prefix
+
+
+def handler_prompt(handler, system: str, user: str, n_images: int) -> str:
+    """The vision chat handler's own prompt text for the images (first, in order)
+    and the step text, with the projector's media marker where each image goes."""
+    import llama_cpp.mtmd_cpp as mtmd
+    from jinja2.sandbox import ImmutableSandboxedEnvironment
+
+    urls = [f"mapgpt-image-{i}" for i in range(n_images)]
+    content = [{"type": "image_url", "image_url": {"url": url}} for url in urls] + [{"type": "text", "text": user}]
+    template = ImmutableSandboxedEnvironment(trim_blocks=True, lstrip_blocks=True).from_string(handler.CHAT_FORMAT)
+    # a dict, because some handlers' templates name the handler as `self`, which render() takes as itself
+    text = template.render({"messages": [{"role": "system", "content": system}, {"role": "user", "content": content}],
+                            "add_generation_prompt": True, "eos_token": "", "bos_token": "", "self": handler})
+    marker = mtmd.mtmd_default_marker().decode()
+    for url in urls:
+        text = text.replace(url, marker)
+    return text
+
+
+@contextlib.contextmanager
+def _mtmd_chunks(handler, text: str, paths: list[Path], add_special: bool = True):
+    """``text`` (with one media marker per image) and the images, tokenized by the
+    projector's mtmd context; yields the list of chunks, freed afterwards."""
     import ctypes
 
     import llama_cpp.mtmd_cpp as mtmd
 
-    data = path.read_bytes()
-    with _quiet_stderr():
-        bitmap = mtmd.mtmd_helper_bitmap_init_from_buf(
-            handler.mtmd_ctx, (ctypes.c_uint8 * len(data)).from_buffer(bytearray(data)), len(data), False)
-    if bitmap is None:
-        raise ModelError(f"llama.cpp could not decode the image {path}")
-    chunks = mtmd.mtmd_input_chunks_init()
+    bitmaps, chunks = [], mtmd.mtmd_input_chunks_init()
     try:
-        marker = mtmd.mtmd_default_marker()
-        text = mtmd.mtmd_input_text()
-        text.text, text.text_len, text.add_special, text.parse_special = marker, len(marker), False, True
+        for path in paths:
+            data = Path(path).read_bytes()
+            with _quiet_stderr():
+                bitmap = mtmd.mtmd_helper_bitmap_init_from_buf(
+                    handler.mtmd_ctx, (ctypes.c_uint8 * len(data)).from_buffer(bytearray(data)), len(data), False)
+            if bitmap is None:
+                raise ModelError(f"llama.cpp could not decode the image {path}")
+            bitmaps.append(bitmap)
+        encoded = text.encode()
+        inp = mtmd.mtmd_input_text()
+        inp.text, inp.text_len, inp.add_special, inp.parse_special = encoded, len(encoded), add_special, True
         with _quiet_stderr():
-            status = mtmd.mtmd_tokenize(handler.mtmd_ctx, chunks, ctypes.byref(text),
-                                        (mtmd.mtmd_bitmap_p_ctypes * 1)(bitmap), 1)
+            status = mtmd.mtmd_tokenize(handler.mtmd_ctx, chunks, ctypes.byref(inp),
+                                        (mtmd.mtmd_bitmap_p_ctypes * len(bitmaps))(*bitmaps), len(bitmaps))
         if status != 0:
-            raise ModelError(f"llama.cpp could not tokenize the image {path} (mtmd_tokenize returned {status})")
-        return int(mtmd.mtmd_helper_get_n_tokens(chunks))
+            raise ModelError(f"llama.cpp could not tokenize the prompt with its {len(paths)} images (mtmd_tokenize: {status})")
+        yield [mtmd.mtmd_input_chunks_get(chunks, i) for i in range(mtmd.mtmd_input_chunks_size(chunks))]
     finally:
         mtmd.mtmd_input_chunks_free(chunks)
-        mtmd.mtmd_bitmap_free(bitmap)
+        for bitmap in bitmaps:
+            mtmd.mtmd_bitmap_free(bitmap)
 
 
-class _GuidedLogits:
-    """A llama-cpp-python logits processor for a sampling loop we do not own (the
-    vision chat handler's): it follows the generated tokens, records the option
-    letters' probabilities at ``Action:`` from the raw logits, and masks the logits
-    with an llguidance matcher. (Sampling here ourselves, to compute the mask only
-    on rejection as ``_decode`` does, measured no faster: 32.0 vs 31.7 tokens/s on
-    Gemma 3 270M, against 36.5 unconstrained.)"""
+def _chunk_text_tokens(chunk) -> list[int] | None:
+    """A text chunk's tokens; None for an image chunk."""
+    import ctypes
 
-    def __init__(self, llm, matcher, letters: dict[str, int]):
-        self.llm, self.matcher, self.letters = llm, matcher, letters
-        self.prompt_length: int | None = None
-        self.generated: list[int] = []
-        self.text = b""
-        self.scores: dict[str, float] | None = None
+    import llama_cpp.mtmd_cpp as mtmd
 
-    def __call__(self, input_ids: np.ndarray, logits: np.ndarray) -> np.ndarray:
-        if self.prompt_length is None:
-            self.prompt_length = len(input_ids)
-        new = [int(t) for t in input_ids[self.prompt_length + len(self.generated):]]
-        if new:
-            if self.matcher is not None and not self.matcher.consume_tokens(new):
-                raise ModelError(f"llguidance refused the sampled tokens {new}: {self.matcher.get_error()}")
-            self.generated += new
-            self.text += self.llm.detokenize(new)
-        logits = np.array(logits, dtype=np.float32)
-        if self.letters and self.scores is None and at_action_slot(self.text.decode(errors="ignore")):
-            self.scores = option_probabilities(logits, self.letters)
-        if self.matcher is not None:
-            apply_bitmask(logits, self.matcher.compute_bitmask())
-        return logits
+    if mtmd.mtmd_input_chunk_get_type(chunk) != mtmd.MTMD_INPUT_CHUNK_TYPE_TEXT:
+        return None
+    n = ctypes.c_size_t()
+    ptr = mtmd.mtmd_input_chunk_get_tokens_text(chunk, ctypes.byref(n))
+    return [ptr[i] for i in range(n.value)]
 
 
 @dataclass
@@ -155,7 +161,9 @@ class LlamaCppBackend:
 
     The prompt's longest common prefix with what the context already holds is
     not evaluated again (the task description is shared by every step), and the
-    count of those tokens is reported as ``cached_tokens``.
+    count of those tokens is reported as ``cached_tokens``. With a projector, the
+    vision chat handler supplies the chat template and the mtmd context; images are
+    evaluated through mtmd and the answer sampled by the same loop.
     ``grammar_engine`` is ``llguidance`` (token masks computed by llguidance in
     our own sampling loop) or ``gbnf`` (llama.cpp's built-in grammar sampler).
     """
@@ -231,8 +239,17 @@ class LlamaCppBackend:
             raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
         for _, path in images:
             if str(path) not in self._image_tokens:
-                self._image_tokens[str(path)] = _image_positions(self.llm.chat_handler, Path(path))
+                self._image_tokens[str(path)] = self._image_positions(Path(path))
         return sum(self._image_tokens[str(path)] for _, path in images)
+
+    def _image_positions(self, path: Path) -> int:
+        """Prompt positions the projector gives one image, wrapper tokens of models
+        that use them included (tokenized by mtmd, not encoded)."""
+        import llama_cpp.mtmd_cpp as mtmd
+
+        handler = self.llm.chat_handler
+        with _mtmd_chunks(handler, mtmd.mtmd_default_marker().decode(), [path], add_special=False) as chunks:
+            return sum(int(mtmd.mtmd_input_chunk_get_n_tokens(c)) for c in chunks)
 
     def _logits(self) -> np.ndarray:
         import llama_cpp
@@ -241,13 +258,27 @@ class LlamaCppBackend:
         return np.ctypeslib.as_array(ptr, shape=(self.llm.n_vocab(),)).copy()
 
     def _letter_token_ids(self, labels) -> dict[str, int]:
+        """The token that is exactly each letter: what follows ``Action: `` (the
+        space is already written). Tokenizing the bare letter is not enough for
+        SentencePiece vocabularies that add a space prefix ("A" -> "▁A" or
+        "▁", "A"); those are looked up in the vocabulary."""
         out = {}
         for label in labels:
             if label not in self._letter_tokens:
                 ids = self.llm.tokenize(label.encode(), add_bos=False, special=False)
-                self._letter_tokens[label] = ids[0]
+                if len(ids) == 1 and self.llm.detokenize(ids) == label.encode():
+                    self._letter_tokens[label] = ids[0]
+                else:
+                    self._letter_tokens[label] = self._bare_token(label)
             out[label] = self._letter_tokens[label]
         return out
+
+    def _bare_token(self, text: str) -> int:
+        target = text.encode()
+        for token in range(self.llm.n_vocab()):
+            if self.llm.detokenize([token]) == target:
+                return token
+        raise ModelError(f"{self.model} has no token for the option letter {text!r}: action scores need one")
 
     def reset_cache(self) -> None:
         """Forget the evaluated prompt: the next one is evaluated from scratch."""
@@ -289,14 +320,60 @@ class LlamaCppBackend:
         llm.eval(tokens[prefix:])
         return prefix
 
+    def _prefill_with_images(self, request: CompletionRequest) -> tuple[list[int], int]:
+        """Evaluate a prompt with images: the vision chat handler's template, the
+        projector's tokenization, images through mtmd, text through llama. The text
+        before the first image (the task description) reuses the context's common
+        prefix as text prompts do; the rest is evaluated every step. Returns the
+        prompt as input_ids holds it (IMAGE_POSITION where images went) and the
+        number of cached positions."""
+        import ctypes
+
+        import llama_cpp
+        import llama_cpp.mtmd_cpp as mtmd
+
+        llm, handler = self.llm, self.llm.chat_handler
+        text = handler_prompt(handler, request.system, request.user, len(request.images))
+        with _mtmd_chunks(handler, text, [path for _, path in request.images]) as chunks:
+            positions = sum(int(mtmd.mtmd_input_chunk_get_n_tokens(c)) for c in chunks)
+            if positions + 1 > self.context_size:
+                raise ModelError(f"prompt of {positions} positions ({len(request.images)} images included) "
+                                 f"does not fit the context of {self.context_size}")
+            first = _chunk_text_tokens(chunks[0]) or []
+            held = llm.input_ids[: min(llm.n_tokens, len(first))].tolist()
+            prefix = next((i for i, (a, b) in enumerate(zip(held, first)) if a != b), len(held))
+            memory = llama_cpp.llama_get_memory(llm.ctx)
+            if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
+                prefix = 0
+            if prefix == 0:
+                llama_cpp.llama_memory_clear(memory, True)
+            llm.n_tokens = prefix
+            if first[prefix:]:
+                llm.eval(first[prefix:])
+            for chunk in chunks[1 if first else 0:]:
+                tokens = _chunk_text_tokens(chunk)
+                if tokens is not None:
+                    llm.eval(tokens)
+                    continue
+                start, end = llm.n_tokens, llama_cpp.llama_pos(0)
+                with _quiet_stderr():
+                    status = mtmd.mtmd_helper_eval_chunk_single(handler.mtmd_ctx, llm.ctx, chunk, start, 0, llm.n_batch,
+                                                                False, ctypes.byref(end))
+                if status != 0:
+                    raise ModelError(f"llama.cpp could not evaluate an image of the prompt (mtmd: {status})")
+                llm.input_ids[start:end.value] = IMAGE_POSITION
+                llm.n_tokens = end.value
+        return llm.input_ids[: llm.n_tokens].tolist(), prefix
+
     def complete(self, request: CompletionRequest) -> Completion:
+        started = time.perf_counter()
         if request.images:
             if not self.multimodal:
                 raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
-            return self._complete_vision(request)
-        started = time.perf_counter()
-        tokens = self.tokenize(self.prompt_text(request.system, request.user))
-        cached = self._prefill(tokens)
+            tokens, cached = self._prefill_with_images(request)
+        else:
+            tokens = self.tokenize(self.prompt_text(request.system, request.user))
+            cached = self._prefill(tokens)
         prefill = time.perf_counter() - started
         if request.constraint is not None and self.grammar_engine == "gbnf":
             return self._complete_gbnf(request, tokens, started, cached, prefill)
@@ -321,7 +398,8 @@ class LlamaCppBackend:
         vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
         out: list[int] = []
         text = b""
-        scores = None
+        # one option: its probability among the options is 1 (and the grammar may force the letter past the slot)
+        scores = {labels[0]: 1.0} if self.action_scores and labels and len(labels) == 1 else None
         while len(out) < budget:
             logits = None
             if self.action_scores and scores is None and labels and at_action_slot(text.decode(errors="ignore")):
@@ -352,45 +430,6 @@ class LlamaCppBackend:
                 return out, scores, "stop"
             self.llm.eval(new)
         return out, scores, "length"
-
-    def _complete_vision(self, request: CompletionRequest) -> Completion:
-        """Images through llama-cpp-python's vision chat handler, which owns the
-        sampling loop: the constraint and the action scores ride along as a logits
-        processor (llguidance), or the constraint goes to llama.cpp's GBNF sampler."""
-        import base64
-
-        from llama_cpp import LlamaGrammar
-
-        started = time.perf_counter()
-        # Images first, then the text that names them in order: the Llava-family
-        # handlers render every image before any text whatever the content order.
-        content = [{"type": "image_url", "image_url": {"url": "data:image/jpeg;base64,"
-                                                        + base64.b64encode(Path(path).read_bytes()).decode()}}
-                   for _, path in request.images]
-        content.append({"type": "text", "text": request.user})
-        grammar = None
-        matcher = None
-        if request.constraint is not None:
-            if self.grammar_engine == "gbnf":
-                grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
-            else:
-                matcher = self.compile_constraint(request.constraint)
-        letters = self._letter_token_ids(request.option_labels) if self.action_scores and request.option_labels else {}
-        guide = _GuidedLogits(self.llm, matcher, letters) if matcher is not None or letters else None
-        with _quiet_stderr():  # mtmd logs every image it encodes
-            try:
-                result = self.llm.create_chat_completion(
-                    messages=[{"role": "system", "content": request.system}, {"role": "user", "content": content}],
-                    grammar=grammar, logits_processor=[guide] if guide else None, max_tokens=request.token_budget(),
-                    temperature=request.temperature, seed=request.seed, top_k=0, top_p=1.0, min_p=0.0,
-                    repeat_penalty=1.0,
-                )
-            except ValueError as exc:  # the handler's errors: prompt past n_ctx, undecodable image, ...
-                raise ModelError(f"{self.model} (multimodal): {exc}") from None
-        choice, usage = result["choices"][0], result["usage"]
-        return Completion(choice["message"]["content"] or "", usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, 0, guide.scores if guide else None,
-                          "stop" if choice["finish_reason"] == "stop" else "length")
 
     def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float, cached: int,
                        prefill: float) -> Completion:
