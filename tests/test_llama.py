@@ -87,6 +87,8 @@ def test_gbnf_engine_also_holds(backend, demo, response_format):
     text = gbnf.complete(request).text
     parsed = parse_answer(text, list(request.constraint.labels), response_format)
     assert parsed.ok and parsed.action in request.constraint.labels, text
+    scores = gbnf.complete(request).option_scores  # watched by a logits processor ahead of the grammar sampler
+    assert set(scores) == set(request.constraint.labels) and sum(scores.values()) == pytest.approx(1.0)
 
 
 def test_prompt_longer_than_context_is_a_clear_error(backend, demo):

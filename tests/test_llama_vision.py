@@ -120,9 +120,8 @@ def test_both_grammar_engines_and_action_scores_on_the_image_path(vision_backend
         labels = request.constraint.labels
         parsed = parse_answer(completion.text, list(labels), request.constraint.response_format)
         assert parsed.ok and parsed.action in labels, completion.text
-        if engine == "llguidance":  # llama.cpp's GBNF sampler owns its loop: no scores (as on the text path)
-            scores = completion.option_scores
-            assert set(scores) == set(labels) and sum(scores.values()) == pytest.approx(1.0)
+        scores = completion.option_scores
+        assert set(scores) == set(labels) and sum(scores.values()) == pytest.approx(1.0)
     # this vocabulary adds a space prefix: "A" alone tokenizes as "\u2581", "A"; the scores need the bare letters
     ids = backend._letter_token_ids("ABCD")
     assert len(set(ids.values())) == 4 and all(backend.llm.detokenize([t]) == l.encode() for l, t in ids.items())

@@ -155,6 +155,23 @@ def _chunk_text_tokens(chunk) -> list[int] | None:
     return [ptr[i] for i in range(n.value)]
 
 
+class _ScoreRecorder:
+    """A llama-cpp-python logits processor that only watches: at ``Action:`` it
+    records the option letters' probabilities from the raw logits (it runs before
+    llama.cpp's grammar sampler) and passes the logits on unchanged."""
+
+    def __init__(self, llm, prompt_length: int, letters: dict[str, int]):
+        self.llm, self.prompt_length, self.letters = llm, prompt_length, letters
+        self.scores: dict[str, float] | None = None
+
+    def __call__(self, input_ids: np.ndarray, logits: np.ndarray) -> np.ndarray:
+        if self.scores is None and self.letters:
+            text = self.llm.detokenize([int(t) for t in input_ids[self.prompt_length:]]).decode(errors="ignore")
+            if at_action_slot(text):
+                self.scores = option_probabilities(np.asarray(logits), self.letters)
+        return logits
+
+
 @dataclass
 class LlamaCppBackend:
     """One loaded GGUF model.
@@ -438,12 +455,17 @@ class LlamaCppBackend:
         from llama_cpp import LlamaGrammar
 
         grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+        labels = request.option_labels
+        recorder = _ScoreRecorder(self.llm, len(tokens), self._letter_token_ids(labels)) if self.action_scores else None
         result = self.llm.create_completion(
             tokens, max_tokens=request.token_budget(len(tokens), self.context_size), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
-            seed=request.seed, grammar=grammar, repeat_penalty=1.0,
+            seed=request.seed, grammar=grammar, repeat_penalty=1.0, logits_processor=[recorder] if recorder else None,
         )
         choice = result["choices"][0]
         usage = result["usage"]
+        scores = recorder.scores if recorder else None
+        if recorder and scores is None and len(labels) == 1:
+            scores = {labels[0]: 1.0}
         return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, cached, None,
+                          time.perf_counter() - started, cached, scores,
                           "stop" if choice["finish_reason"] == "stop" else "length", prefill)
