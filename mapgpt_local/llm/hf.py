@@ -111,12 +111,15 @@ class TransformersBackend:
     def count_tokens(self, text: str) -> int:
         return len(self.tokenizer(text, add_special_tokens=False)["input_ids"])
 
+    def _require_images(self) -> None:
+        if self.processor is None:
+            raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+
     def count_image_tokens(self, images) -> int:
         """The processor's expansion of one image placeholder, measured once per image size."""
         if not images:
             return 0
-        if self.processor is None:
-            raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+        self._require_images()
         from PIL import Image
 
         total = 0
@@ -204,8 +207,7 @@ class TransformersBackend:
     def _inputs(self, request: CompletionRequest):
         text = self.prompt_text(request.system, request.user, request.images)
         if request.images:
-            if self.processor is None:
-                raise ModelError(f"model {self.model} takes no images; use --system two-stage")
+            self._require_images()
             from PIL import Image
 
             pics = [Image.open(p).convert("RGB") for _, p in request.images]
@@ -241,16 +243,13 @@ class TransformersBackend:
         start = 0 if "pixel_values" in inputs else self._resume(ids, prefix)
         if start == 0:
             self._past = None
+        cached = start
         if self._uncroppable and not extra:
             split = reusable_prefix(self._last_prompt, ids, self.context_size)
             if split > start:
                 self._forward(inputs["input_ids"][:, start:split])
                 self._checkpoint = (ids[:split], copy.deepcopy(self._past))
-                start, cached = split, start
-            else:
-                cached = start
-        else:
-            cached = start
+                start = split
         logits = self._forward(inputs["input_ids"][:, start:], **extra)
         self._held, self._last_prompt = ids, ids
         return logits, cached, len(ids)

@@ -21,9 +21,11 @@ from .sampling import (
     answer_finished,
     apply_bitmask,
     at_action_slot,
+    common_prefix,
     option_probabilities,
     reusable_prefix,
     sample_token,
+    single_option_scores,
 )
 
 
@@ -162,7 +164,7 @@ class _ScoreRecorder:
 
     def __init__(self, llm, prompt_length: int, letters: dict[str, int]):
         self.llm, self.prompt_length, self.letters = llm, prompt_length, letters
-        self.scores: dict[str, float] | None = None
+        self.scores: dict[str, float] | None = single_option_scores(list(letters))
 
     def __call__(self, input_ids: np.ndarray, logits: np.ndarray) -> np.ndarray:
         if self.scores is None and self.letters:
@@ -249,11 +251,14 @@ class LlamaCppBackend:
     def count_tokens(self, text: str) -> int:
         return len(self.llm.tokenize(text.encode(), add_bos=False, special=True))
 
+    def _require_images(self) -> None:
+        if not self.multimodal:
+            raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
+
     def count_image_tokens(self, images) -> int:
         if not images:
             return 0
-        if not self.multimodal:
-            raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
+        self._require_images()
         for _, path in images:
             if str(path) not in self._image_tokens:
                 self._image_tokens[str(path)] = self._image_positions(Path(path))
@@ -286,23 +291,24 @@ class LlamaCppBackend:
                 if len(ids) == 1 and self.llm.detokenize(ids) == label.encode():
                     self._letter_tokens[label] = ids[0]
                 else:
-                    self._letter_tokens[label] = self._bare_token(label)
+                    self._letter_tokens.update(self._single_letter_tokens())
+                if label not in self._letter_tokens:
+                    raise ModelError(f"{self.model} has no token for the option letter {label!r}: action scores need one")
             out[label] = self._letter_tokens[label]
         return out
 
-    def _bare_token(self, text: str) -> int:
-        target = text.encode()
+    def _single_letter_tokens(self) -> dict[str, int]:
+        """Every capital letter's own token, in one pass over the vocabulary."""
+        found: dict[str, int] = {}
         for token in range(self.llm.n_vocab()):
-            if self.llm.detokenize([token]) == target:
-                return token
-        raise ModelError(f"{self.model} has no token for the option letter {text!r}: action scores need one")
+            piece = self.llm.detokenize([token])
+            if len(piece) == 1 and b"A" <= piece <= b"Z":
+                found.setdefault(piece.decode(), token)
+        return found
 
     def reset_cache(self) -> None:
         """Forget the evaluated prompt: the next one is evaluated from scratch."""
         self.llm.n_tokens = 0
-
-    def _matcher(self, request: CompletionRequest):
-        return self.compile_constraint(request.constraint)
 
     def compile_constraint(self, constraint):
         """An llguidance matcher for this answer shape and option set (cheap: the
@@ -324,17 +330,23 @@ class LlamaCppBackend:
     # -- generation --------------------------------------------------------
     def _prefill(self, tokens: list[int]) -> int:
         """Evaluate ``tokens``, reusing the context's common prefix; returns its length."""
+        prefix = self._keep_prefix(reusable_prefix(self._held_tokens(), tokens, self.context_size))
+        self.llm.eval(tokens[prefix:])
+        return prefix
+
+    def _held_tokens(self) -> list[int]:
+        return self.llm.input_ids[: self.llm.n_tokens].tolist()
+
+    def _keep_prefix(self, prefix: int) -> int:
+        """Drop what the context holds past ``prefix`` tokens; returns how many it kept."""
         import llama_cpp
 
-        llm = self.llm
-        prefix = reusable_prefix(llm.input_ids[: llm.n_tokens].tolist(), tokens, self.context_size)
-        memory = llama_cpp.llama_get_memory(llm.ctx)
+        memory = llama_cpp.llama_get_memory(self.llm.ctx)
         if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
             prefix = 0  # this context cannot drop a suffix: start over
         if prefix == 0:
             llama_cpp.llama_memory_clear(memory, True)
-        llm.n_tokens = prefix
-        llm.eval(tokens[prefix:])
+        self.llm.n_tokens = prefix
         return prefix
 
     def _prefill_with_images(self, request: CompletionRequest) -> tuple[list[int], int]:
@@ -357,14 +369,8 @@ class LlamaCppBackend:
                 raise ModelError(f"prompt of {positions} positions ({len(request.images)} images included) "
                                  f"does not fit the context of {self.context_size}")
             first = _chunk_text_tokens(chunks[0]) or []
-            held = llm.input_ids[: min(llm.n_tokens, len(first))].tolist()
-            prefix = next((i for i, (a, b) in enumerate(zip(held, first)) if a != b), len(held))
-            memory = llama_cpp.llama_get_memory(llm.ctx)
-            if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
-                prefix = 0
-            if prefix == 0:
-                llama_cpp.llama_memory_clear(memory, True)
-            llm.n_tokens = prefix
+            # all of the first text chunk may be reused: an image follows it, so no logits are needed there
+            prefix = self._keep_prefix(common_prefix(self._held_tokens(), first))
             if first[prefix:]:
                 llm.eval(first[prefix:])
             for chunk in chunks[1 if first else 0:]:
@@ -385,8 +391,7 @@ class LlamaCppBackend:
     def complete(self, request: CompletionRequest) -> Completion:
         started = time.perf_counter()
         if request.images:
-            if not self.multimodal:
-                raise ModelError(f"model {self.model} takes no images: give its projector (--mmproj) or use --system two-stage")
+            self._require_images()
             tokens, cached = self._prefill_with_images(request)
         else:
             tokens = self.tokenize(self.prompt_text(request.system, request.user))
@@ -394,7 +399,7 @@ class LlamaCppBackend:
         prefill = time.perf_counter() - started
         if request.constraint is not None and self.grammar_engine == "gbnf":
             return self._complete_gbnf(request, tokens, started, cached, prefill)
-        matcher = self._matcher(request) if request.constraint is not None else None
+        matcher = self.compile_constraint(request.constraint) if request.constraint is not None else None
         budget = request.token_budget(len(tokens), self.context_size)
         out, scores, stop_reason = self._decode(matcher, request.option_labels, budget, request.temperature,
                                                 np.random.default_rng(request.seed))
@@ -415,8 +420,7 @@ class LlamaCppBackend:
         vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
         out: list[int] = []
         text = b""
-        # one option: its probability among the options is 1 (and the grammar may force the letter past the slot)
-        scores = {labels[0]: 1.0} if self.action_scores and labels and len(labels) == 1 else None
+        scores = single_option_scores(labels) if self.action_scores and labels else None
         while len(out) < budget:
             logits = None
             if self.action_scores and scores is None and labels and at_action_slot(text.decode(errors="ignore")):
@@ -455,17 +459,14 @@ class LlamaCppBackend:
         from llama_cpp import LlamaGrammar
 
         grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
-        labels = request.option_labels
-        recorder = _ScoreRecorder(self.llm, len(tokens), self._letter_token_ids(labels)) if self.action_scores else None
+        recorder = (_ScoreRecorder(self.llm, len(tokens), self._letter_token_ids(request.option_labels))
+                    if self.action_scores else None)
         result = self.llm.create_completion(
             tokens, max_tokens=request.token_budget(len(tokens), self.context_size), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
             seed=request.seed, grammar=grammar, repeat_penalty=1.0, logits_processor=[recorder] if recorder else None,
         )
         choice = result["choices"][0]
         usage = result["usage"]
-        scores = recorder.scores if recorder else None
-        if recorder and scores is None and len(labels) == 1:
-            scores = {labels[0]: 1.0}
         return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, cached, scores,
+                          time.perf_counter() - started, cached, recorder.scores if recorder else None,
                           "stop" if choice["finish_reason"] == "stop" else "length", prefill)

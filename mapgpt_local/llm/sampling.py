@@ -50,14 +50,26 @@ def option_probabilities(logits: np.ndarray, letter_tokens: dict[str, int]) -> d
     return {letter: float(x) for letter, x in zip(letter_tokens, p)}
 
 
+def single_option_scores(labels) -> dict[str, float] | None:
+    """With one option on offer its probability among the options is 1: known
+    before decoding, and needed because a grammar may force that letter straight
+    past the ``Action:`` slot where scores are read."""
+    return {labels[0]: 1.0} if len(labels) == 1 else None
+
+
+def common_prefix(a: list[int], b: list[int]) -> int:
+    """Length of the longest common prefix of two token lists."""
+    n = 0
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        n += 1
+    return n
+
+
 def reusable_prefix(held: list[int], tokens: list[int], context_size: int) -> int:
     """How many leading prompt tokens the KV cache already holds (always leaving one
     to evaluate, for fresh logits); raises when the prompt cannot fit the context."""
     if len(tokens) + 1 > context_size:
         raise ModelError(f"prompt of {len(tokens)} tokens does not fit the context of {context_size}")
-    prefix = 0
-    for a, b in zip(held, tokens[:-1]):
-        if a != b:
-            break
-        prefix += 1
-    return prefix
+    return common_prefix(held, tokens[:-1])
