@@ -27,6 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from mapgpt_local.data import DataDir, demo_data_dir  # noqa: E402
 from mapgpt_local.llm.llama_cpp import LlamaCppBackend  # noqa: E402
 from mapgpt_local.llm.registry import ModelRegistry, ModelSpec  # noqa: E402
+from eval.bench_decoding import generation_tps  # noqa: E402
 from tests.helpers import varied_requests  # noqa: E402
 
 
@@ -40,12 +41,8 @@ def stand_in(folder: Path) -> tuple[Path, Path]:
 
 def generation_rate(backend, requests) -> tuple[float, float]:
     """Tokens/s and ms/token of generation, the prompt's evaluation excluded."""
-    tokens = seconds = 0.0
-    for request in requests:
-        completion = backend.complete(request)
-        tokens += completion.tokens_out
-        seconds += completion.seconds - completion.prefill_seconds
-    return tokens / seconds, 1000 * seconds / tokens
+    tps = generation_tps(backend, requests)
+    return tps, 1000 / tps
 
 
 def main() -> int:

@@ -45,20 +45,24 @@ class RecordingBackend:
         return self.inner.complete(request)
 
 
-def varied_requests(data, n: int, response_formats=("text",), one_stage=False, **prompt):
-    """``n`` real step requests from the demo episodes (both tasks, many option sets),
-    gathered by driving the agent with the rule backend."""
+def recorded_requests(data, episodes, response_formats=("text",), **prompt) -> list:
+    """Every step request of ``episodes``, in order, gathered by driving the agent
+    with the rule backend (episode i answers in ``response_formats[i % len]``)."""
     from mapgpt_local.llm.simple import RuleBackend
 
     recorder = RecordingBackend(RuleBackend())
-    episodes = load_episodes(data, "demo", "demo")
     env = NavEnv(data.graphs)
     for i, ep in enumerate(episodes):
-        fmt = response_formats[i % len(response_formats)]
-        agent = demo_agent(data, [], one_stage=one_stage, response_format=fmt, **prompt)
+        agent = demo_agent(data, [], response_format=response_formats[i % len(response_formats)], **prompt)
         agent.backend = recorder
         run_episode(env, agent, ep)
-    requests = recorder.requests
+    return recorder.requests
+
+
+def varied_requests(data, n: int, response_formats=("text",), one_stage=False, **prompt):
+    """``n`` real step requests from the demo episodes (both tasks, many option sets)."""
+    requests = recorded_requests(data, load_episodes(data, "demo", "demo"), response_formats,
+                                 one_stage=one_stage, **prompt)
     step = max(1, len(requests) // n)
     chosen = requests[::step][:n]
     assert len(chosen) == n, f"only {len(requests)} requests gathered"
@@ -66,12 +70,6 @@ def varied_requests(data, n: int, response_formats=("text",), one_stage=False, *
 
 
 def episode_requests(data, episode_id: str, **prompt):
-    """Every step request of one demo episode, in order (rule backend driving)."""
-    from mapgpt_local.llm.simple import RuleBackend
-
-    recorder = RecordingBackend(RuleBackend())
+    """Every step request of one demo episode, in order."""
     episode = next(e for e in load_episodes(data, "demo", "demo") if e.id == episode_id)
-    agent = demo_agent(data, [], **prompt)
-    agent.backend = recorder
-    run_episode(NavEnv(data.graphs), agent, episode)
-    return recorder.requests
+    return recorded_requests(data, [episode], **prompt)

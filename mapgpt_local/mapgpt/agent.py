@@ -67,7 +67,7 @@ def shrink_steps(values: dict[str, str], history: list[str], tmap: TopologicalMa
     if ghosts:
         slim["supplementary"] = "\nPlaces " + ", ".join(map(str, ghosts))
     if images:
-        slim["images"] = render_image_list(list(option_images))
+        slim["images"] = render_image_list(option_images)
     yield "supplementary: ids only", slim, option_images
     yield "previous planning: cut", {**slim, "previous_planning": slim["previous_planning"][:80]}, option_images
 
@@ -133,10 +133,12 @@ class MapGPTAgent:
             global_actions=settings.global_actions,
         )
         surroundings = self.observer.surroundings(scan, here) if st.episode.task == "reverie" else ""
-        values = step_values(st.episode, st.tmap, options, st.history, st.planning, surroundings, settings)
+        images = option_images = ()
+        if settings.one_stage:
+            images = tuple(prompt_images(st.tmap, options))
+            option_images = tuple(prompt_images(st.tmap, options, ghosts=False))
+        values = step_values(st.episode, st.tmap, options, st.history, st.planning, surroundings, settings, images)
         constraint = self._constraint(options) if self.config.constrained else None
-        images, option_images = ((tuple(prompt_images(st.tmap, options)), tuple(prompt_images(st.tmap, options, ghosts=False)))
-                                 if settings.one_stage else ((), ()))
         user, images, shrunk = self._fit(values, st, constraint, images, option_images)
         request = CompletionRequest(
             system=st.system,

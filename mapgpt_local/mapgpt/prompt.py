@@ -8,7 +8,6 @@ from ..data.episodes import Episode
 from ..templating import fill
 from .render import (
     ActionOption,
-    prompt_images,
     render_action_options,
     render_coordinate_map,
     render_history,
@@ -51,8 +50,9 @@ def step_values(
     previous_planning: str,
     surroundings: str,
     settings: PromptSettings,
+    images: tuple = (),
 ) -> dict[str, str]:
-    """The values ``step.txt`` is filled with."""
+    """The values ``step.txt`` is filled with; ``images`` are the attached ``(label, image)``."""
     coordinates = settings.map_format == "coordinates"
     return {
         "instruction": episode.instruction,
@@ -64,7 +64,7 @@ def step_values(
         "surroundings": surroundings,
         "step": str(tmap_step(tmap)),
         "action_options": render_action_options(options),
-        "images": render_image_list(prompt_images(tmap, options)) if settings.one_stage else "",
+        "images": render_image_list(images),
     }
 
 

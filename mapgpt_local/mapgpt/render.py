@@ -138,7 +138,7 @@ def prompt_images(tmap: TopologicalMap, options: list[ActionOption], ghosts: boo
     return [(f"Image {p}", tmap.views[p].image) for p in places if tmap.views[p].image is not None]
 
 
-def render_image_list(images: list[tuple[str, object]]) -> str:
+def render_image_list(images) -> str:
     """The labels of the attached images, in the order they are attached.
 
     Chat templates differ in where they put images (many put them all before
