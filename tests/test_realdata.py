@@ -88,3 +88,30 @@ def test_official_definitions_on_a_real_detour(real_data, r2r):
     shortest = graph.distance(ep.start, ep.goal)
     assert s["spl"] == pytest.approx(s["sr"] * shortest / max(tl, shortest))
     assert s["osr"] == float(min(graph.distance(v, ep.goal) for v in traj) < 3)
+
+
+def test_the_papers_72_scene_design(real_data):
+    """R2R val-seen reuses the training scans: train (61) + val-unseen (11) are the 72 scenes."""
+    from mapgpt_local.data import sample_episodes
+
+    pool = load_episodes(real_data, "r2r", "train,val_unseen")
+    chosen = sample_episodes(pool, per_scene=3, seed=0)
+    scans = {e.scan for e in chosen}
+    assert len(chosen) == 216 and len(scans) == 72
+    assert all(sum(e.scan == s for e in chosen) == 3 for s in scans)
+    unseen = {e.scan for e in load_episodes(real_data, "r2r", "val_unseen")}
+    assert len(scans & unseen) == 11 and len(scans - unseen) == 61
+    assert [e.id for e in sample_episodes(pool, per_scene=3, seed=0)] == [e.id for e in chosen]
+
+
+def test_trajectories_record_the_reference_headings(real_data, r2r):
+    import math
+
+    env = NavEnv(real_data.graphs)
+    step = math.pi * 2.0 / 12
+    for ep in r2r[:200]:
+        result = run_episode(env, OracleAgent(), ep)
+        (_, h0, e0), rest = result.trajectory[0], result.trajectory[1:]
+        assert h0 == round(ep.heading % (2 * math.pi) / step) % 12 * step and e0 == 0.0
+        for vp, heading, elevation in rest:
+            assert heading / step == round(heading / step) and elevation in (-math.pi / 6, 0.0, math.pi / 6)

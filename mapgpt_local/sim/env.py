@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Union
 
 from ..errors import IllegalActionError
-from .geometry import elevation_between, heading_between, normalize_angle, view_index
+from .geometry import elevation_between, heading_between, normalize_angle, snap_heading, view_elevation, view_heading
 from .graph import GraphStore, NavGraph
+from .sweep import sweep_candidates
 
 if TYPE_CHECKING:
     from ..data.episodes import Episode
@@ -29,15 +29,27 @@ class _StopAction:
 Stop = _StopAction()
 """The stop action: ``env.step(Stop)`` ends the episode where the agent stands."""
 
-Action = Union[str, _StopAction]
+@dataclass(frozen=True)
+class Route:
+    """One action that walks along ``viewpoints`` (each a neighbour of the one before),
+    as MapGPT's global actions do: every hop is in the trajectory, the whole walk
+    counts as one of the episode's actions."""
+
+    viewpoints: tuple[str, ...]
+
+
+Action = Union[str, Route, _StopAction]
 
 
 @dataclass(frozen=True)
 class Neighbour:
     """A navigable viewpoint adjacent to the agent, in MatterSim terms.
 
-    ``rel_heading`` is normalised to (-pi, pi], positive to the right;
-    ``view_index`` is the discretised view (0..35) nearest to the neighbour.
+    ``heading``/``elevation`` are the bearing toward the neighbour; ``rel_heading``
+    is that bearing minus the agent's heading, normalised to (-pi, pi], positive to
+    the right; ``view_index`` is the discretised view (0..35) the reference's sweep
+    assigns it (see ``sweep.py``): its image, and the heading the agent faces after
+    moving there.
     """
 
     viewpoint: str
@@ -61,8 +73,8 @@ class AgentState:
 class Observation:
     """What the simulator reports after ``reset`` or ``step``.
 
-    Neighbours are ordered by nearest view index (sweeping views 0..35 as the
-    reference implementation does), then by distance.
+    Neighbours are in the order of the reference's sweep over views 0..35
+    (``sweep.py``): the same at a place whatever the agent's heading.
     """
 
     state: AgentState
@@ -81,8 +93,12 @@ class NavEnv:
     """Discrete navigation over a set of scans.
 
     ``reset(episode)`` places the agent at the episode's start; ``step(action)``
-    moves to a neighbour (a viewpoint id) or stops (``Stop``). The episode is
-    truncated after ``max_actions`` moves.
+    moves to a neighbour (a viewpoint id), along a ``Route`` or stops (``Stop``).
+    The episode is truncated after ``max_actions`` actions.
+
+    Headings follow MatterSim with discretised views: the start heading snaps to
+    the 30-degree grid, and a move first turns to the neighbour's view, so the
+    agent then faces that view's heading and elevation.
     """
 
     graphs: GraphStore
@@ -105,7 +121,7 @@ class NavEnv:
         graph = self.graphs[episode.scan]
         graph.require(episode.start)
         self.episode = episode
-        self.state = AgentState(episode.scan, episode.start, episode.heading % math.tau, 0.0)
+        self.state = AgentState(episode.scan, episode.start, snap_heading(episode.heading), 0.0)
         self.trajectory = [(self.state.viewpoint, self.state.heading, self.state.elevation)]
         self.actions_taken = 0
         self.done = False
@@ -117,12 +133,10 @@ class NavEnv:
             graph = self.graphs[scan]
             here = graph.positions[viewpoint]
             rows = []
-            for nb in graph.neighbours(viewpoint):
-                there = graph.positions[nb]
-                h = heading_between(here, there)
-                e = elevation_between(here, there)
-                rows.append((nb, h, e, graph.edge_length(viewpoint, nb), view_index(h, e)))
-            rows.sort(key=lambda r: (r[4], r[3], r[0]))
+            for seen in sweep_candidates(here, {nb: graph.positions[nb] for nb in graph.neighbours(viewpoint)}):
+                there = graph.positions[seen.viewpoint]
+                rows.append((seen.viewpoint, heading_between(here, there), elevation_between(here, there),
+                             graph.edge_length(viewpoint, seen.viewpoint), seen.view_index))
             self._absolute[key] = rows
         return self._absolute[key]
 
@@ -161,17 +175,25 @@ class NavEnv:
             self.done = True
             obs = self.observe()
             return obs, 0.0, True, False, {"distance_to_goal": before}
-        if not isinstance(action, str) or not self.graph.has_edge(self.state.viewpoint, action):
-            raise IllegalActionError(
-                f"episode {self.episode.id}: {action!r} is not a navigable neighbour of "
-                f"{self.state.viewpoint} in scan {self.state.scan}"
-            )
-        here = self.graph.positions[self.state.viewpoint]
-        there = self.graph.positions[action]
-        self.state = AgentState(self.state.scan, action, heading_between(here, there), 0.0)
-        self.trajectory.append((action, self.state.heading, self.state.elevation))
+        hops = action.viewpoints if isinstance(action, Route) else (action,)
+        if not hops:
+            raise IllegalActionError(f"episode {self.episode.id}: an empty route")
+        for hop in hops:
+            self._move(hop)
         self.actions_taken += 1
         truncated = self.actions_taken >= self.max_actions
         self.done = truncated
         after = self.distance_to_goal()
         return self.observe(), before - after, False, truncated, {"distance_to_goal": after}
+
+    def _move(self, viewpoint) -> None:
+        s = self.state
+        offered = {vp: ix for vp, _, _, _, ix in self._absolute_neighbours(s.scan, s.viewpoint)}
+        if not isinstance(viewpoint, str) or viewpoint not in offered:
+            raise IllegalActionError(
+                f"episode {self.episode.id}: {viewpoint!r} is not a navigable neighbour of "
+                f"{s.viewpoint} in scan {s.scan}"
+            )
+        view = offered[viewpoint]
+        self.state = AgentState(s.scan, viewpoint, view_heading(view), view_elevation(view))
+        self.trajectory.append((viewpoint, self.state.heading, self.state.elevation))

@@ -12,7 +12,19 @@ import math
 
 HEADING_BINS = 12
 ELEVATION_LEVELS = 3
-VIEW_STEP = math.radians(30)
+# MatterSim's own expressions, so that headings compare exactly as the reference's do
+VIEW_STEP = math.pi * 2.0 / HEADING_BINS
+ELEVATION_STEP = math.pi / 6.0
+
+
+def snap_heading(heading: float) -> float:
+    """MatterSim's discretised heading: normalised to [0, 2pi), then rounded (half away
+    from zero, as ``std::lround``) to a multiple of 30 degrees, 360 becoming 0."""
+    h = math.fmod(heading, 2 * math.pi)
+    while h < 0.0:
+        h += 2 * math.pi
+    step = math.floor(h / VIEW_STEP + 0.5)
+    return (0 if step == HEADING_BINS else step) * VIEW_STEP
 
 
 def normalize_angle(angle: float) -> float:
@@ -60,4 +72,4 @@ def view_heading(index: int) -> float:
 
 def view_elevation(index: int) -> float:
     """Elevation of the centre of view ``index``."""
-    return (index // HEADING_BINS - 1) * VIEW_STEP
+    return (index // HEADING_BINS - 1) * ELEVATION_STEP
