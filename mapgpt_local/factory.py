@@ -73,6 +73,8 @@ def build_agent(args, data: DataDir):
         seed=args.seed,
         thought_chars=args.thought_chars,
         planning_chars=args.planning_chars,
+        max_images=args.max_images,
+        over_max_images=args.over_max_images,
     )
     agent = MapGPTAgent(build_backend(args), observer, PromptTemplates.load(args.prompts), config)
     return agent, summarize_runs
@@ -80,7 +82,8 @@ def build_agent(args, data: DataDir):
 
 RUN_KEYS = ("dataset", "agent", "sample", "per_scene", "seed", "limit", "max_actions", "backend", "model", "system",
             "no_map", "no_planning", "map_format", "global_actions", "stop_after", "response_format", "no_grammar",
-            "temperature", "max_tokens", "thought_chars", "planning_chars", "grammar_engine")
+            "temperature", "max_tokens", "thought_chars", "planning_chars", "grammar_engine", "max_images",
+            "over_max_images")
 
 
 def run_config(args, data: DataDir, split: str) -> dict:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import fields
+
 from mapgpt_local.data import load_episodes
 from mapgpt_local.llm.simple import ScriptedBackend
 from mapgpt_local.mapgpt import MapGPTAgent, MapGPTConfig, PromptSettings, PromptTemplates
@@ -14,9 +16,14 @@ def answer(letter: str, plan: str = "Go on toward the goal.") -> str:
     return f"Thought: I choose {letter}.\nDistance: unknown\nNew Planning: {plan}\nAction: {letter}"
 
 
-def demo_agent(data, answers, *, one_stage=False, **prompt) -> MapGPTAgent:
+CONFIG_KEYS = {f.name for f in fields(MapGPTConfig)} - {"prompt"}
+
+
+def demo_agent(data, answers, *, one_stage=False, **settings) -> MapGPTAgent:
+    """``settings`` are PromptSettings fields, or MapGPTConfig fields."""
     observer = Observer.from_data(data, image_root=data.root / "images" if one_stage else None)
-    config = MapGPTConfig(prompt=PromptSettings(one_stage=one_stage, **prompt))
+    config_kw = {k: settings.pop(k) for k in list(settings) if k in CONFIG_KEYS}
+    config = MapGPTConfig(prompt=PromptSettings(one_stage=one_stage, **settings), **config_kw)
     return MapGPTAgent(ScriptedBackend(list(answers)), observer, PromptTemplates.load(), config)
 
 

@@ -89,7 +89,7 @@ def test_replay_prints_steps(tmp_path, capsys):
     capsys.readouterr()
     assert run_cli("replay", out) == 0
     text = capsys.readouterr().out
-    assert "episode 1_0" in text and "=== step 0 at dh_hall_door ===" in text and ">>> " in text
+    assert "episode 1_0" in text and "=== step 0 at dh_hall_door (heading 0 deg) ===" in text and ">>> " in text
     assert run_cli("replay", out, "zz") == 2
 
 

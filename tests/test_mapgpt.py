@@ -133,10 +133,38 @@ def test_scripted_episode_and_per_step_record(demo):
     assert all(s["tokens_in"] > 0 and s["tokens_out"] > 0 for s in steps)
 
 
-def test_unparseable_answer_stops_and_is_counted(demo):
-    result, record = run_demo(demo, "1_0", ["I think we should go left"])
-    assert record["parse_failures"] == 1 and len(result.trajectory) == 1
-    assert record["steps"][0]["parse_error"] == "no 'Action:' field"
+def test_unparseable_answers_fall_back_as_the_reference(demo):
+    # before --stop-after (3) an unparseable answer takes the first movement option, then it stops
+    result, record = run_demo(demo, "1_0", ["I think we should go left"] * 4)
+    steps = record["steps"]
+    assert record["parse_failures"] == 4 and record["fallbacks"] == 4
+    assert [s["action"]["kind"] for s in steps] == ["move", "move", "move", "stop"]
+    assert all(s["action"]["label"] == s["options"][0]["label"] == "A" for s in steps[:3])
+    assert [s["fallback"].split(" (")[0] for s in steps] == ["first movement option"] * 3 + ["stop"]
+    assert steps[0]["parse_error"] == "no 'Action:' field"
+    assert len(result.trajectory) == 4
+
+
+def test_step_record_has_pose_and_every_option(demo):
+    import json
+
+    from mapgpt_local.mapgpt.record import StepRecord
+
+    result, record = run_demo(demo, "1_0", [answer("A"), answer("B"), answer("B"), answer("A")])
+    steps = record["steps"]
+    for step, (vp, heading, elevation) in zip(steps, result.trajectory):
+        assert (step["viewpoint"], step["heading"], step["elevation"]) == (vp, heading, elevation)
+        assert {tuple(o) for o in step["options"]} == {("label", "kind", "text", "viewpoint", "view_index", "place")}
+        moves = [o for o in step["options"] if o["kind"] == "move"]
+        assert moves and all(isinstance(o["view_index"], int) and o["place"] is not None for o in moves)
+        assert step["prompt"].endswith("\n".join(f"{o['label']}. {o['text']}" for o in step["options"]))
+    # a move faces the chosen neighbour's view: the next step's heading is that view's
+    chosen = next(o for o in steps[0]["options"] if o["label"] == "A")
+    assert steps[1]["heading"] == pytest.approx((chosen["view_index"] % 12) * math.pi / 6)
+    again = StepRecord.from_json(json.loads(json.dumps(steps[1])))
+    assert again.to_json() == steps[1]
+    with pytest.raises(KeyError, match="raw"):
+        StepRecord.from_json({k: v for k, v in steps[1].items() if k != "raw"})
 
 
 def test_no_map_and_no_planning_ablations(demo):
@@ -144,7 +172,20 @@ def test_no_map_and_no_planning_ablations(demo):
     prompt, system = record["steps"][1]["prompt"], record["system"]
     assert "Map:" not in prompt and "Trajectory:" not in prompt and "Supplementary" not in prompt
     assert "Previous Planning" not in prompt and "'Map'" not in system and "New Planning" not in system
-    assert "three parts" in system
+    assert "three parts" in system and "marked with IDs" not in system
+    # the paper's baseline options and history: "{direction} {observation}", no place ids
+    assert "Place" not in prompt
+    options = prompt.split("Action options (step 1):\n")[1].splitlines()
+    assert options and all(line[1:3] == ". " and line.split(" to ", 1)[1].startswith("<") for line in options)
+    assert record["steps"][1]["prompt"].split("History: ")[1].startswith("step 0: ")
+
+
+def test_no_map_one_stage_numbers_the_option_images(demo):
+    _, record = run_demo(demo, "1_0", [answer("A")] * 4, use_map=False, one_stage=True)
+    step = record["steps"][1]
+    moves = [o for o in step["options"] if o["kind"] == "move"]
+    assert [o["text"].rsplit(" ", 2)[1:] for o in moves] == [["Image", str(i)] for i in range(len(moves))]
+    assert len(step["images"]) == len(moves) and "Place" not in step["prompt"]
 
 
 def test_coordinate_map_ablation(demo):
@@ -154,16 +195,34 @@ def test_coordinate_map_ablation(demo):
     assert "Place 0 is at (0.0, 0.0, 0.0)\nPlace 1 is at (0.0, 2.5, 0.0)" in prompt
 
 
-def test_global_action_walks_the_known_route(demo):
+def test_global_action_is_one_decision_along_the_known_route(demo):
     # 1_0 starts at the hall door: A forward, B right (kitchen door), then
     # place 4 (living room doorway) is a ghost; choose it globally.
     result, record = run_demo(demo, "1_0", [answer("A"), answer("B"), "Thought: back\nAction: E", answer("A")],
                               global_actions=True)
     third = record["steps"][2]
     assert third["action"]["kind"] == "global" and third["action"]["viewpoint"] == "dh_living_east"
+    assert third["route"] == ["dh_hall_inner", "dh_living_east"]
     path = [t[0] for t in result.trajectory]
     assert path[:5] == ["dh_hall_door", "dh_hall_inner", "dh_kitchen_door", "dh_hall_inner", "dh_living_east"]
-    assert len(record["steps"]) == 4  # the route's intermediate move needed no decision
+    # one decision, one of the episode's actions; the route's hops are in the trajectory and in TL
+    assert [s["step"] for s in record["steps"]] == [0, 1, 2, 3]
+    assert len(record["steps"]) == 4 and result.scores["steps"] == 4
+    fourth = record["steps"][3]["prompt"]
+    assert "Trajectory: Place 0 1 3 1 4" in fourth and "Action options (step 3):" in fourth
+    assert "step 2: move back to Place 4" in fourth and "step 3:" not in fourth
+
+
+def test_global_actions_count_as_one_action_against_the_limit(demo):
+    from mapgpt_local.runner import run_episode
+    from mapgpt_local.sim import NavEnv
+    from tests.helpers import demo_agent
+
+    ep = next(e for e in load_episodes(demo, "demo", "demo") if e.id == "1_0")
+    agent = demo_agent(demo, [answer("A"), answer("B"), "Thought: back\nAction: E"], global_actions=True)
+    result = run_episode(NavEnv(demo.graphs, max_actions=3), agent, ep)
+    assert len(agent.episode_record()["steps"]) == 3  # truncated after the third decision, not its first hop
+    assert [t[0] for t in result.trajectory][-1] == "dh_living_east"
 
 
 def test_reverie_prompt_has_surroundings(demo):
@@ -172,36 +231,66 @@ def test_reverie_prompt_has_surroundings(demo):
     assert "target object" in record["system"]
 
 
-def test_shrink_policy_order(demo):
+def test_shrink_policy_order():
+    from mapgpt_local.mapgpt.agent import PromptDraft
+
     m = TopologicalMap()
     m.update(obs("a", [("b", 0, 12), ("c", 1.5, 15)]), views("b", "c"))
     m.update(obs("b", [("a", 3.1, 18)], 1), views("a"))
     values = {"history": "h", "supplementary": "\nPlace 2: <c>", "previous_planning": "p" * 200}
-    steps = list(shrink_steps(values, ["one", "two", "three"], m, (), ()))
-    assert [w for w, _, _ in steps] == ["history: dropped 1 oldest", "history: dropped 2 oldest",
-                                        "supplementary: ids only", "previous planning: cut"]
+    steps = list(shrink_steps(PromptDraft(values, (), ()), ["one", "two", "three"], m))
+    assert [w for w, _, _ in steps] == [
+        ["history: dropped 1 oldest"], ["history: dropped 2 oldest"],
+        ["history: dropped 2 oldest", "supplementary: ids only"],
+        ["history: dropped 2 oldest", "supplementary: ids only", "previous planning: cut"]]
     assert steps[0][1]["history"] == "(steps 0-0 omitted), step 1: two, step 2: three"
     assert steps[2][1]["supplementary"] == "\nPlaces 2"
     assert len(steps[3][1]["previous_planning"]) == 80
     assert all(images == () for _, _, images in steps) and "images" not in steps[3][1]
 
 
-def test_shrinking_supplementary_info_stops_attaching_its_images():
+def test_one_stage_attaches_every_observed_place_and_drops_oldest_visited_first():
+    from mapgpt_local.mapgpt.agent import PromptDraft, cap_images
+    from mapgpt_local.mapgpt.render import image_drop_order, prompt_images
+
     m = TopologicalMap()
-    m.update(obs("a", [("b", 0, 12), ("c", 1.5, 15)]), views("b", "c"))
-    m.update(obs("b", [("a", 3.1, 18)], 1), views("a"))
-    everything = (("Image 0", "a.jpg"), ("Image 2", "c.jpg"))
-    options_only = (("Image 0", "a.jpg"),)
-    values = {"history": "h", "supplementary": "\nPlace 2 which is corresponding to Image 2",
-              "previous_planning": "p", "images": "Image 0, Image 2"}
-    steps = list(shrink_steps(values, ["one"], m, everything, options_only))
-    assert [(w, images) for w, _, images in steps] == [("supplementary: ids only", options_only),
-                                                       ("previous planning: cut", options_only)]
-    assert steps[0][1]["images"] == "Image 0" and steps[0][1]["supplementary"] == "\nPlaces 2"
+    pics = lambda *vps: {v: ViewDescription(f"<{v}>", image=f"{v}.jpg") for v in vps}
+    m.update(obs("a", [("b", 0, 12), ("c", 1.5, 15)]), pics("b", "c"))
+    m.update(obs("b", [("a", 3.1, 18), ("d", 0, 12)], 1), pics("a", "d"))
+    m.update(obs("d", [("b", 3.1, 18), ("e", 0, 12)], 2), pics("b", "e"))
+    options = build_action_options(m, obs("d", [("b", 3.1, 18), ("e", 0, 12)], 2), one_stage=True, stop_allowed=False)
+    # visited places (a was seen again from b), the current place, options and ghosts, in place order
+    images = prompt_images(m, options)
+    assert [label for label, _ in images] == ["Image 0", "Image 1", "Image 2", "Image 3", "Image 4"]
+    # first to go: visited a, then the current place d, then ghost c; the options' b and e stay
+    assert image_drop_order(m, options) == ["Image 0", "Image 3", "Image 2"]
+    values = {"images": "", "history": "h", "supplementary": "s", "previous_planning": "p"}
+    draft = PromptDraft(values, tuple(images), tuple(image_drop_order(m, options)))
+    capped = cap_images(draft, 3)
+    assert capped.left_out == ("Image 0", "Image 3") and capped.values["images"] == "Image 1, Image 2, Image 4"
+    assert cap_images(draft, 1).images == (("Image 1", "b.jpg"), ("Image 4", "e.jpg"))  # options are kept
+    steps = list(shrink_steps(draft, ["one"], m))
+    assert [w for w, _, _ in steps[:3]] == [["images: left out Image 0"], ["images: left out Image 0, Image 3"],
+                                            ["images: left out Image 0, Image 3, Image 2"]]
+    assert steps[2][2] == (("Image 1", "b.jpg"), ("Image 4", "e.jpg"))
+
+
+def test_max_images_caps_or_stops(demo):
+    _, record = run_demo(demo, "1_0", [answer(l) for l in "ABCA"], one_stage=True, max_images=2)
+    steps = record["steps"]
+    assert all(len(s["images"]) <= max(2, sum(o["kind"] == "move" for o in s["options"])) for s in steps)
+    capped = [s for s in steps if s["shrunk"]]
+    assert capped and all(s["shrunk"][0].startswith("images: left out") and "(--max-images 2)" in s["shrunk"][0]
+                          for s in capped)
+    _, record = run_demo(demo, "1_0", [answer(l) for l in "ABCA"], one_stage=True, max_images=2,
+                         over_max_images="stop")
+    last = record["steps"][-1]
+    assert last["action"]["kind"] == "stop" and last["fallback"].startswith("stop (") and last["raw"] == ""
+    assert record["llm_calls"] == len(record["steps"]) - 1
 
 
 def test_image_tokens_count_against_the_context(demo):
-    """A one-stage step whose images alone overflow the budget drops the ghost images."""
+    """A one-stage step whose images overflow the budget leaves out images, oldest visited first."""
     from mapgpt_local.llm.simple import ScriptedBackend
     from mapgpt_local.runner import run_episode
     from mapgpt_local.sim import NavEnv
@@ -214,17 +303,21 @@ def test_image_tokens_count_against_the_context(demo):
     ep = next(e for e in load_episodes(demo, "demo", "demo") if e.id == "1_0")
     agent = demo_agent(demo, [], one_stage=True)
     system_words = agent.backend.count_tokens(render_system_for(agent, ep))
-    # room for the words of a step and four images, not five or six
-    agent.backend = CostlyImages([answer(l) for l in "ABCA"], context_size=system_words + 736 + 200 + 4 * 150)
+    # room for the words of a step and four images, not more
+    agent.backend = CostlyImages([answer(l) for l in "ABCA"], context_size=system_words + 1704 + 32 + 200 + 4 * 150)
     run_episode(NavEnv(demo.graphs), agent, ep)
     steps = agent.episode_record()["steps"]
-    assert steps[0]["shrunk"] == [] and len(steps[0]["images"]) == 1
+    assert steps[0]["shrunk"] == []
     squeezed = [s for s in steps if s["shrunk"]]
-    assert squeezed and all(s["shrunk"] == ["supplementary: ids only"] for s in squeezed)
+    assert squeezed and all(len(s["shrunk"]) == 1 and s["shrunk"][0].startswith("images: left out Image ")
+                            for s in squeezed)
     for s in squeezed:
         attached = s["prompt"].splitlines()[0].split(": ", 1)[1].split(", ")
         assert len(attached) == len(s["images"]) <= 4
-        assert "corresponding to Image" not in s["prompt"].split("Supplementary Info:")[1].split("Action options")[0]
+        left_out = s["shrunk"][0].removeprefix("images: left out ").split(", ")
+        assert not set(left_out) & set(attached)
+        offered = {f"Image {o['place']}" for o in s["options"] if o["place"] is not None}
+        assert offered <= set(attached)
 
 
 def render_system_for(agent, episode) -> str:
@@ -241,13 +334,15 @@ def test_long_prompt_is_shrunk_and_recorded(demo):
 
     ep = next(e for e in load_episodes(demo, "demo", "demo") if e.id == "2_0")
     agent = demo_agent(demo, [])
-    # words stand for tokens here: system 414, answer reserve 300+300+40+64 plus a 32 margin,
-    # step messages 98, 134, 190, 246 words: a 200-word budget fits the first three
-    agent.backend = ScriptedBackend([answer(l) for l in "AAAAAA"], context_size=414 + 736 + 200)
+    # words stand for tokens here: the system message, the answer reserve (the field bounds,
+    # 1000 + 40 + 600, plus 64) and a 32-token margin, then step messages of 98, 134, 190 and
+    # 246 words: a 200-word budget fits the first three
+    system_words = agent.backend.count_tokens(render_system_for(agent, ep))
+    agent.backend = ScriptedBackend([answer(l) for l in "AAAAAA"], context_size=system_words + 1704 + 32 + 200)
     run_episode(NavEnv(demo.graphs), agent, ep)
     steps = agent.episode_record()["steps"]
     assert [s["shrunk"] for s in steps[:3]] == [[], [], []]
     # the fourth step does not fit even with one history entry left, so Supplementary Info went too
-    assert steps[3]["shrunk"] == ["supplementary: ids only"]
+    assert steps[3]["shrunk"] == ["history: dropped 2 oldest", "supplementary: ids only"]
     assert "(steps 0-1 omitted), step 2:" in steps[3]["prompt"] and "\nPlaces " in steps[3]["prompt"]
     assert len(steps[3]["prompt"].split()) <= 200

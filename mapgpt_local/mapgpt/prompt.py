@@ -51,8 +51,11 @@ def step_values(
     surroundings: str,
     settings: PromptSettings,
     images: tuple = (),
+    step: int | None = None,
 ) -> dict[str, str]:
-    """The values ``step.txt`` is filled with; ``images`` are the attached ``(label, image)``."""
+    """The values ``step.txt`` is filled with; ``images`` are the attached ``(label, image)``;
+    ``step`` is the decision number (default: places visited so far, which differs
+    only after a global action's route)."""
     coordinates = settings.map_format == "coordinates"
     return {
         "instruction": episode.instruction,
@@ -62,7 +65,7 @@ def step_values(
         "supplementary": render_supplementary(tmap, settings.one_stage),
         "previous_planning": previous_planning,
         "surroundings": surroundings,
-        "step": str(tmap_step(tmap)),
+        "step": str(tmap_step(tmap) if step is None else step),
         "action_options": render_action_options(options),
         "images": render_image_list(images),
     }

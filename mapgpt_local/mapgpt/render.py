@@ -16,13 +16,15 @@ NO_SUPPLEMENTARY = "Nothing yet."
 
 @dataclass(frozen=True)
 class ActionOption:
-    """One lettered choice. ``kind`` is ``stop``, ``move`` (a neighbour) or ``global`` (a ghost place)."""
+    """One lettered choice. ``kind`` is ``stop``, ``move`` (a neighbour) or ``global`` (a ghost place);
+    ``view_index`` is a neighbour's view (its image, and the heading after the move)."""
 
     label: str
     kind: str
     text: str
     place: int | None = None
     viewpoint: str | None = None
+    view_index: int | None = None
 
     def render(self) -> str:
         return f"{self.label}. {self.text}"
@@ -62,6 +64,12 @@ def place_reference(place: int, one_stage: bool, description: str) -> str:
     return f"Place {place} which is corresponding to Image {place}" if one_stage else f"Place {place}: {description}"
 
 
+def observation_reference(index: int, one_stage: bool, description: str) -> str:
+    """The no-map ablation's reference to a neighbour: its observation, no place id
+    (one-stage: the ``index``-th attached image)."""
+    return f"Image {index}" if one_stage else description
+
+
 def build_action_options(
     tmap: TopologicalMap,
     observation: Observation,
@@ -69,20 +77,25 @@ def build_action_options(
     one_stage: bool,
     stop_allowed: bool,
     global_actions: bool = False,
+    use_map: bool = True,
 ) -> list[ActionOption]:
-    """``A. stop`` (when allowed), then one option per neighbour, then ghost places if global."""
-    raw: list[tuple[str, str, int | None, str | None]] = []
+    """``A. stop`` (when allowed), then one option per neighbour in the simulator's
+    order, then ghost places if global. ``use_map=False`` is the paper's baseline
+    option ``{direction} {observation}``, without place ids."""
+    raw: list[tuple] = []
     if stop_allowed:
-        raw.append(("stop", "stop", None, None))
+        raw.append(("stop", "stop", None, None, None))
     heading = observation.state.heading
-    for n in observation.neighbours:
+    for i, n in enumerate(observation.neighbours):
         pid = tmap.place_of[n.viewpoint]
-        text = f"{neighbour_direction(heading, n)} {place_reference(pid, one_stage, tmap.views[pid].text)}"
-        raw.append(("move", text, pid, n.viewpoint))
-    if global_actions:
+        description = tmap.views[pid].text
+        where = place_reference(pid, one_stage, description) if use_map else observation_reference(i, one_stage, description)
+        raw.append(("move", f"{neighbour_direction(heading, n)} {where}", pid, n.viewpoint, n.view_index))
+    if global_actions and use_map:
         for pid in tmap.ghost_places():
-            raw.append(("global", f"move back to {place_reference(pid, one_stage, tmap.views[pid].text)}", pid, tmap.viewpoints[pid]))
-    return [ActionOption(option_letter(i), kind, text, place, vp) for i, (kind, text, place, vp) in enumerate(raw)]
+            raw.append(("global", f"move back to {place_reference(pid, one_stage, tmap.views[pid].text)}",
+                        pid, tmap.viewpoints[pid], None))
+    return [ActionOption(option_letter(i), *fields) for i, fields in enumerate(raw)]
 
 
 def render_action_options(options: list[ActionOption]) -> str:
@@ -130,12 +143,25 @@ def carry_planning(new_planning: str) -> str:
     return new_planning.replace("new", "previous").replace("New", "Previous")
 
 
-def prompt_images(tmap: TopologicalMap, options: list[ActionOption], ghosts: bool = True) -> list[tuple[str, object]]:
-    """One-stage: ``("Image k", image)`` for every image the prompt refers to, in place
-    order; ``ghosts=False`` leaves out those only Supplementary Info refers to."""
-    places = {o.place for o in options if o.place is not None} | (set(tmap.ghost_places()) if ghosts else set())
-    places = sorted(places)
-    return [(f"Image {p}", tmap.views[p].image) for p in places if tmap.views[p].image is not None]
+def prompt_images(tmap: TopologicalMap, options: list[ActionOption], use_map: bool = True) -> list[tuple[str, object]]:
+    """One-stage: ``("Image k", image)`` to attach, as the reference does: every
+    observed place that has an image (visited places, the current one, options and
+    ghosts), in place order. Without the map, the options' images in option order."""
+    if not use_map:
+        moves = [o for o in options if o.kind == "move"]
+        return [(f"Image {i}", tmap.views[o.place].image) for i, o in enumerate(moves)
+                if tmap.views[o.place].image is not None]
+    return [(f"Image {p}", tmap.views[p].image) for p in sorted(tmap.views) if tmap.views[p].image is not None]
+
+
+def image_drop_order(tmap: TopologicalMap, options: list[ActionOption]) -> list[str]:
+    """Labels of the images that may be left out when the prompt is too long, first to
+    go first: visited places by first visit (the current place last among them), then
+    ghost places by id. The options' own images are never dropped."""
+    offered = {o.place for o in options if o.place is not None}
+    visited = [p for p in tmap.explored() if p != tmap.current] + [tmap.current]
+    order = [p for p in visited + tmap.ghost_places() if p not in offered]
+    return [f"Image {p}" for p in order]
 
 
 def render_image_list(images) -> str:

@@ -30,7 +30,7 @@ class TopologicalMap:
     connections: dict[int, list[int]] = field(default_factory=dict)
     views: dict[int, ViewDescription] = field(default_factory=dict)
     positions: dict[int, tuple[float, float, float]] = field(default_factory=dict)
-    edge_lengths: dict[frozenset[int], float] = field(default_factory=dict)
+    edge_lengths: dict[tuple[int, int], float] = field(default_factory=dict)
     accessible: list[int] = field(default_factory=list)
 
     def _place(self, viewpoint: str) -> int:
@@ -54,7 +54,7 @@ class TopologicalMap:
             self.positions.setdefault(pid, (x + horizontal * math.sin(n.heading),
                                             y + horizontal * math.cos(n.heading),
                                             z + n.distance * math.sin(n.elevation)))
-            self.edge_lengths[frozenset((here, pid))] = n.distance
+            self.edge_lengths[(here, pid)] = n.distance
         self.connections.setdefault(here, list(self.accessible))
 
     @property
@@ -70,13 +70,21 @@ class TopologicalMap:
         visited = set(self.trajectory)
         return [p for p in range(len(self.viewpoints)) if p not in visited and p not in self.accessible]
 
-    def known_graph(self) -> nx.Graph:
-        g = nx.Graph()
-        for key, length in self.edge_lengths.items():
-            a, b = tuple(key)
+    def known_graph(self) -> nx.DiGraph:
+        """Moves known to be possible: from each explored place to what it offered."""
+        g = nx.DiGraph()
+        for (a, b), length in self.edge_lengths.items():
             g.add_edge(a, b, weight=length)
         return g
 
     def route_to(self, place: int) -> list[int]:
-        """Shortest path over known connections from the current place to ``place``."""
-        return nx.shortest_path(self.known_graph(), self.current, place, weight="weight")
+        """Shortest known route from the current place to ``place``, through explored
+        places only (the map knows nothing of the moves out of the others)."""
+        explored = set(self.trajectory)
+        g = self.known_graph()
+        g = g.subgraph([p for p in g if p in explored or p == place])
+        return nx.shortest_path(g, self.current, place, weight="weight")
+
+    def pass_through(self, places: list[int]) -> None:
+        """Record explored places walked through on a route, without a new observation."""
+        self.trajectory.extend(places)
