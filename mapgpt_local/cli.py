@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 import time
 from pathlib import Path
@@ -13,6 +14,28 @@ from .errors import MapGPTError
 METRIC_ORDER = ("n", "tl", "ne", "osr", "sr", "spl", "ndtw", "sdtw", "cls", "steps",
                 "backtrack_ratio", "correction_rate", "parse_failures", "parse_failure_rate", "tokens_in_per_step",
                 "tokens_out_per_step", "seconds_per_step", "cached_prompt_share")
+
+
+def bounded(kind, low=None, high=None):
+    """An argparse type: ``kind`` (int or float) within [low, high], one clear line otherwise."""
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if kind is float and not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if low is not None and value < low:
+            raise argparse.ArgumentTypeError(f"{value} is below the smallest allowed, {low}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"{value} is above the largest allowed, {high}")
+        return value
+    parse.__name__ = kind.__name__
+    return parse
+
+
+POSITIVE = bounded(int, 1)
+SEED = bounded(int, 0, 2**31 - 1)  # llama.cpp reads a negative seed as "random"
 
 
 def add_data_args(p: argparse.ArgumentParser) -> None:
@@ -28,13 +51,15 @@ def build_parser() -> argparse.ArgumentParser:
     run = sub.add_parser("run", help="run an agent over episodes and score it")
     add_data_args(run)
     run.add_argument("--agent", default="mapgpt", choices=["mapgpt", "oracle", "shortest", "random"])
-    run.add_argument("--sample", type=int, default=None, help="N seeded-random episodes")
-    run.add_argument("--per-scene", type=int, default=None, help="K seeded-random instructions per scan")
-    run.add_argument("--seed", type=int, default=0)
-    run.add_argument("--limit", type=int, default=None, help="the first N episodes after sampling")
+    run.add_argument("--sample", type=POSITIVE, default=None, help="N seeded-random episodes")
+    run.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
+    run.add_argument("--seed", type=SEED, default=0)
+    run.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
     run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
-    run.add_argument("--max-actions", type=int, default=15)
+    run.add_argument("--max-actions", type=POSITIVE, default=15)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--fail-fast", action="store_true",
+                     help="stop at the first episode that fails (default: record it in failures.jsonl and go on)")
     g = run.add_argument_group("MapGPT agent")
     g.add_argument("--backend", default="llama-cpp", choices=["llama-cpp", "transformers", "scripted", "rule"])
     g.add_argument("--model", default=None, help="registry name or path (default: the registry's default for the backend)")
@@ -48,18 +73,18 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--no-planning", action="store_true", help="ablation: no adaptive planning")
     g.add_argument("--map-format", default="topological", choices=["topological", "coordinates"])
     g.add_argument("--global-actions", action="store_true", help="ghost places join the action space")
-    g.add_argument("--stop-after", type=int, default=3, help="no stop option before this step")
+    g.add_argument("--stop-after", type=bounded(int, 0), default=3, help="no stop option before this step")
     g.add_argument("--response-format", default="text", choices=["text", "json"])
     g.add_argument("--no-grammar", action="store_true", help="unconstrained decoding (parse failures are counted)")
-    g.add_argument("--temperature", type=float, default=0.0)
-    g.add_argument("--max-tokens", type=int, default=1000, help="answer token limit without a grammar (the reference's 1000)")
-    g.add_argument("--thought-chars", type=int, default=1000, help="longest Thought the grammar allows (the paper's run 600-900)")
-    g.add_argument("--planning-chars", type=int, default=600, help="longest New Planning the grammar allows")
-    g.add_argument("--max-images", type=int, default=None, help="one-stage: at most N images a step (default: all, as the reference)")
+    g.add_argument("--temperature", type=bounded(float, 0.0, 100.0), default=0.0)
+    g.add_argument("--max-tokens", type=POSITIVE, default=1000, help="answer token limit without a grammar (the reference's 1000)")
+    g.add_argument("--thought-chars", type=bounded(int, 1, 100_000), default=1000, help="longest Thought the grammar allows (the paper's run 600-900)")
+    g.add_argument("--planning-chars", type=bounded(int, 1, 100_000), default=600, help="longest New Planning the grammar allows")
+    g.add_argument("--max-images", type=POSITIVE, default=None, help="one-stage: at most N images a step (default: all, as the reference)")
     g.add_argument("--over-max-images", default="drop", choices=["drop", "stop"],
                    help="past --max-images: leave out the oldest visited places' images, or stop as the reference does with GPT-4o")
-    g.add_argument("--n-ctx", type=int, default=None, help="context size (default: the registry's)")
-    g.add_argument("--threads", type=int, default=None)
+    g.add_argument("--n-ctx", type=bounded(int, 256), default=None, help="context size (default: the registry's)")
+    g.add_argument("--threads", type=POSITIVE, default=None)
     g.add_argument("--grammar-engine", default="llguidance", choices=["llguidance", "gbnf"], help="llama.cpp constraint engine")
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
     g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
@@ -94,7 +119,7 @@ def print_metrics(metrics: dict, out=None) -> None:
 
 def cmd_run(args) -> int:
     from .data import DataDir, default_data_dir, load_episodes, sample_episodes
-    from .factory import build_agent, run_config
+    from .factory import build_agent, run_identity
 
     data = DataDir(args.data_dir or default_data_dir())
     split = default_split(args.dataset, args.split)
@@ -103,12 +128,15 @@ def cmd_run(args) -> int:
     if not episodes:
         raise MapGPTError("no episodes selected")
     output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}-{time.strftime('%Y%m%d-%H%M%S')}"
+    from .rundir import RunDir
+
+    RunDir(output)  # a bad --output is refused before a model is loaded
     agent, summarize = build_agent(args, data)
     from .runner import run
 
     print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); agent {agent.name}; output {output}", file=sys.stderr)
-    metrics = run(data, episodes, agent, output, config=run_config(args, data, split), max_actions=args.max_actions,
-                  progress=not args.quiet, summarize=summarize)
+    metrics = run(data, episodes, agent, output, config=run_identity(args, data, split, agent),
+                  max_actions=args.max_actions, progress=not args.quiet, summarize=summarize, fail_fast=args.fail_fast)
     print(f"metrics ({output / 'metrics.json'}):")
     print_metrics(metrics)
     return 0

@@ -15,3 +15,8 @@ class IllegalActionError(MapGPTError):
 
 class ModelError(MapGPTError):
     """A model file is missing or unusable, or a backend cannot run."""
+
+
+class EpisodeError(MapGPTError):
+    """One episode cannot be run to the end (its prompt does not fit the context after
+    every shrink, the model failed on it): the runner records it and goes on."""

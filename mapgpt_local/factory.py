@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 from pathlib import Path
 
 from .agents import BASELINES
@@ -76,21 +78,85 @@ def build_agent(args, data: DataDir):
         max_images=args.max_images,
         over_max_images=args.over_max_images,
     )
-    agent = MapGPTAgent(build_backend(args), observer, PromptTemplates.load(args.prompts), config)
+    templates = PromptTemplates.load(args.prompts)
+    if config.constrained:
+        check_grammars(config, args.grammars)
+    agent = MapGPTAgent(build_backend(args), observer, templates, config)
     return agent, summarize_runs
 
 
-RUN_KEYS = ("dataset", "agent", "sample", "per_scene", "seed", "limit", "max_actions", "backend", "model", "system",
-            "no_map", "no_planning", "map_format", "global_actions", "stop_after", "response_format", "no_grammar",
-            "temperature", "max_tokens", "thought_chars", "planning_chars", "grammar_engine", "max_images",
-            "over_max_images")
+def check_grammars(config, grammar_dir) -> None:
+    """Render every grammar file once with this run's bounds, so a broken or missing
+    one stops the run before it starts, naming the file."""
+    import importlib.util
+
+    from .decoding.constraint import AnswerConstraint, render_checked_gbnf, render_json_schema, render_regex
+
+    for response_format in ("text", "json"):
+        example = AnswerConstraint(labels=("A", "B", "C"), planning=config.prompt.use_planning,
+                                   response_format=response_format, thought_chars=config.thought_chars,
+                                   distance_chars=config.distance_chars, planning_chars=config.planning_chars)
+        if importlib.util.find_spec("llguidance") is not None:
+            render_checked_gbnf(example, grammar_dir)
+    render_regex(example, grammar_dir)
+    render_json_schema(example, grammar_dir)
 
 
-def run_config(args, data: DataDir, split: str) -> dict:
-    """The settings a run directory is tied to (a resume must match them)."""
-    config = {k: getattr(args, k) for k in RUN_KEYS}
-    config.update(split=split, data_dir=str(data.root.resolve()))
-    for k in ("script", "prompts", "grammars", "captions", "image_root"):
-        value = getattr(args, k)
-        config[k] = str(value) if value is not None else None
+# Run options that cannot change a result; every other option of `run` is part of
+# the run's identity, so a new flag joins it without anyone remembering to add it.
+NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast"})
+
+
+def file_digest(path: Path) -> str:
+    """sha256 of a file's contents."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 22), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def folder_digests(folder: Path) -> dict[str, str]:
+    return {p.name: file_digest(p) for p in sorted(Path(folder).iterdir()) if p.is_file()}
+
+
+def _resolved_model(args) -> tuple[str | None, str | None]:
+    """The model file (or folder) a run uses and a digest of its contents."""
+    if args.agent != "mapgpt" or args.backend in ("rule", "scripted"):
+        return None, None
+    from .llm.registry import ModelRegistry
+
+    path = ModelRegistry.load().resolve(args.model, backend=args.backend).locate()
+    if path.is_dir():
+        return str(path.resolve()), hashlib.sha256(json.dumps(folder_digests(path)).encode()).hexdigest()
+    return str(path.resolve()), file_digest(path)
+
+
+def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
+    """Everything a run's results depend on: every option of ``run`` (but the few
+    in ``NOT_IDENTITY``), the data and split, and the contents of the prompt and
+    grammar files, the model, the projector, the script and the captions. A resume
+    must match it key by key (``rundir.RunDir.check_identity``)."""
+    from . import __version__
+    from .resources import resource_dir
+
+    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items()) if k not in NOT_IDENTITY}
+    config.update(split=split, data_dir=str(data.root.resolve()), version=__version__)
+    config["data_files"] = {f"{d}/{d}_{s}.json": file_digest(data.root / d / f"{d}_{s}.json")
+                            for d in ("R2R", "REVERIE") for s in split.split(",")
+                            if (data.root / d / f"{d}_{s}.json").is_file()}
+    if args.dataset in ("reverie", "demo") or args.agent == "mapgpt":
+        bboxes = data.root / "REVERIE" / "BBoxes.json"
+        config["bboxes"] = file_digest(bboxes) if bboxes.is_file() else None
+    if args.agent == "mapgpt":
+        config["prompt_files"] = folder_digests(args.prompts or resource_dir("prompts"))
+        config["completion_layout"] = file_digest(resource_dir("prompts") / "completion_layout.txt")
+        config["grammar_files"] = folder_digests(args.grammars or resource_dir("grammars"))
+        captions = args.captions or data.root / "captions.json"
+        config["captions_file"] = file_digest(captions) if Path(captions).is_file() else None
+        config["model_path"], config["model_digest"] = _resolved_model(args)
+        config["mmproj_digest"] = file_digest(args.mmproj) if args.mmproj else None
+        config["script_digest"] = file_digest(args.script) if args.script else None
+        if agent is not None:
+            config["context_size"] = agent.backend.context_size
     return config

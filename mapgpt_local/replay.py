@@ -8,14 +8,16 @@ from pathlib import Path
 
 from .errors import MapGPTError
 from .mapgpt.record import StepRecord
-from .runner import PREDS, episode_log_path, read_preds
+from .rundir import PREDS, episode_log_path, read_jsonl_rows
 
 
 def replay(run_dir: Path, instr_id: str | None = None, *, full: bool = False, out=None) -> int:
     import sys
 
     out = out or sys.stdout
-    rows = read_preds(Path(run_dir) / PREDS)
+    if not Path(run_dir).is_dir():
+        raise MapGPTError(f"{run_dir} is not a run directory")
+    rows, _ = read_jsonl_rows(Path(run_dir) / PREDS)
     if not rows:
         raise MapGPTError(f"{run_dir}: no finished episodes ({PREDS} missing or empty)")
     instr_id = instr_id or next(iter(rows))

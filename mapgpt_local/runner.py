@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import json
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -13,16 +13,11 @@ from tqdm import tqdm
 from .agents.base import Agent
 from .data.datasets import DataDir, read_json
 from .data.episodes import Episode
-from .errors import DataError, MapGPTError
+from .errors import DataError, EpisodeError, ModelError
 from .metrics import aggregate, score_episode
+from .rundir import (FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json, atomic_write_text,
+                     dump_json)
 from .sim.env import NavEnv
-
-PREDS = "preds.jsonl"
-EPISODES = "episodes"
-SUBMISSION = "submission.json"
-METRICS = "metrics.json"
-CONFIG = "config.json"
-
 
 @dataclass
 class EpisodeResult:
@@ -52,64 +47,23 @@ def run_episode(env: NavEnv, agent: Agent, episode: Episode) -> EpisodeResult:
     return EpisodeResult(episode, list(env.trajectory), score_episode(env.graph, episode, path), agent.episode_record())
 
 
-def episode_log_path(output: Path, instr_id: str) -> Path:
-    return Path(output) / EPISODES / f"{instr_id.replace('/', '_')}.json"
+def check_reachable(data: DataDir, episodes: list[Episode]) -> None:
+    """Refuse episodes whose goal cannot be reached from their start (their NE would be
+    infinite), naming them."""
+    bad = [ep for ep in episodes
+           if math.isinf(data.graphs[ep.scan].distance(ep.start, ep.goal))]
+    if bad:
+        names = ", ".join(f"{ep.id} ({ep.start} -> {ep.goal} in {ep.scan})" for ep in bad[:5])
+        raise DataError(f"{len(bad)} episode(s) have a goal unreachable from their start: {names}")
 
 
-def write_episode_log(output: Path, row: dict) -> None:
-    """Move an agent's bulky per-step record (prompts, raw outputs) out of the preds row."""
-    agent = row.get("agent") or {}
-    if "steps" not in agent:
-        return
-    log = {"instr_id": row["instr_id"], "scan": row["scan"], "system": agent.pop("system", ""), "steps": agent.pop("steps")}
-    path = episode_log_path(output, row["instr_id"])
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(log, indent=1) + "\n")
-
-
-def read_preds(path: Path) -> dict[str, dict]:
-    """Finished episodes of an earlier run; a line cut short by a kill is reported and dropped."""
-    done: dict[str, dict] = {}
-    if not path.is_file():
-        return done
-    lines = path.read_text().splitlines()
-    for i, line in enumerate(lines):
-        if not line.strip():
-            continue
-        try:
-            row = json.loads(line)
-        except json.JSONDecodeError:
-            if i == len(lines) - 1:
-                print(f"warning: {path}: dropping a truncated last line (an interrupted write)", file=sys.stderr)
-                continue
-            raise DataError(f"{path}: line {i + 1} is not valid JSON") from None
-        done[row["instr_id"]] = row
-    return done
-
-
-def check_config(output: Path, config: dict) -> None:
-    """Refuse to resume a run directory made with different settings."""
-    path = output / CONFIG
-    if path.is_file():
-        old = json.loads(path.read_text())
-        diff = {k: (old.get(k), v) for k, v in config.items() if old.get(k) != v}
-        if diff:
-            raise MapGPTError(
-                f"{output} holds a run with other settings ({', '.join(f'{k}: {a!r} -> {b!r}' for k, (a, b) in diff.items())}); "
-                "use a new --output directory"
-            )
-    else:
-        output.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(config, indent=2, sort_keys=True) + "\n")
-
-
-def write_outputs(output: Path, episodes: list[Episode], rows: dict[str, dict], extra_metrics: dict | None = None) -> dict:
+def write_outputs(rundir: RunDir, episodes: list[Episode], rows: dict[str, dict], extra_metrics: dict | None = None) -> dict:
     ordered = [rows[ep.id] for ep in episodes if ep.id in rows]
     submission = [{"instr_id": r["instr_id"], "trajectory": r["trajectory"]} for r in ordered]
-    (output / SUBMISSION).write_text(json.dumps(submission) + "\n")
+    atomic_write_json(rundir.file(SUBMISSION), submission)
     metrics = aggregate([r["scores"] for r in ordered])
     metrics.update(extra_metrics or {})
-    (output / METRICS).write_text(json.dumps(metrics, indent=2) + "\n")
+    atomic_write_json(rundir.file(METRICS), metrics, indent=2)
     return metrics
 
 
@@ -123,34 +77,51 @@ def run(
     max_actions: int = 15,
     progress: bool = True,
     summarize=None,
+    fail_fast: bool = False,
 ) -> dict:
     """Run ``agent`` on every episode not yet in ``output/preds.jsonl``.
 
-    Each finished episode is appended at once, so a killed run loses at most the
-    episode in flight and a rerun with the same settings resumes. ``summarize``
-    turns the finished rows into extra metrics (the MapGPT agent's token counts).
+    The directory is locked for the run; each finished episode is appended at once
+    (so a killed run loses at most the episode in flight) and a rerun with the same
+    settings resumes. An episode that fails on its own (``EpisodeError``, or a model
+    error while it runs) is recorded in ``failures.jsonl`` with its reason and the
+    run goes on, unless ``fail_fast``; a resume tries it again. ``summarize`` turns
+    the finished rows into extra metrics (the MapGPT agent's token counts).
     """
-    output = Path(output)
-    check_config(output, config)
-    rows = read_preds(output / PREDS)
-    # rewrite what was read, so a line cut short by a kill is not appended to
-    (output / PREDS).write_text("".join(json.dumps(r) + "\n" for r in rows.values()))
-    todo = [ep for ep in episodes if ep.id not in rows]
-    env = NavEnv(data.graphs, max_actions=max_actions)
-    started = time.perf_counter()
-    with open(output / PREDS, "a") as fh, tqdm(
-        total=len(episodes), initial=len(episodes) - len(todo), desc=agent.name, unit="ep", disable=not progress
-    ) as bar:
-        for ep in todo:
-            row = run_episode(env, agent, ep).to_json()
-            write_episode_log(output, row)
-            fh.write(json.dumps(row) + "\n")
-            fh.flush()
-            rows[ep.id] = row
-            bar.update(1)
-    extra = summarize([rows[ep.id] for ep in episodes]) if summarize else {}
-    extra["wall_seconds"] = round(time.perf_counter() - started, 3)
-    return write_outputs(output, episodes, rows, extra)
+    rundir = RunDir(output)
+    check_reachable(data, episodes)
+    with rundir.lock():
+        rundir.check_identity(config)
+        rows = rundir.finished()
+        failures: dict[str, dict] = {}
+        todo = [ep for ep in episodes if ep.id not in rows]
+        env = NavEnv(data.graphs, max_actions=max_actions)
+        started = time.perf_counter()
+        with tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=agent.name, unit="ep",
+                  disable=not progress) as bar:
+            for ep in todo:
+                try:
+                    row = run_episode(env, agent, ep).to_json()
+                except (EpisodeError, ModelError) as exc:
+                    if fail_fast:
+                        raise
+                    reason = str(exc) if ep.id in str(exc) else f"episode {ep.id}: {exc}"
+                    tqdm.write(f"warning: {reason} (recorded in {FAILURES}; the run goes on)", file=sys.stderr)
+                    failures[ep.id] = {"instr_id": ep.id, "scan": ep.scan, "reason": reason}
+                    bar.update(1)
+                    continue
+                rundir.write_episode_log(row)
+                rundir.append(PREDS, row)
+                rows[ep.id] = row
+                bar.update(1)
+        if failures:
+            atomic_write_text(rundir.file(FAILURES), "".join(dump_json(f) + "\n" for f in failures.values()))
+        elif rundir.file(FAILURES).exists():
+            rundir.file(FAILURES).unlink()
+        extra = summarize([rows[ep.id] for ep in episodes if ep.id in rows]) if summarize else {}
+        extra["failed"] = len(failures)
+        extra["wall_seconds"] = round(time.perf_counter() - started, 3)
+        return write_outputs(rundir, episodes, rows, extra)
 
 
 def score_submission(data: DataDir, episodes: list[Episode], submission_path: Path) -> tuple[dict, list[dict]]:
@@ -160,6 +131,7 @@ def score_submission(data: DataDir, episodes: list[Episode], submission_path: Pa
         raise DataError(f"{submission_path}: expected a list of {{instr_id, trajectory}}")
     by_id = {ep.id: ep for ep in episodes}
     scores = []
+    seen: dict[str, int] = {}
     for i, row in enumerate(rows):
         try:
             instr_id, traj = str(row["instr_id"]), row["trajectory"]
@@ -167,16 +139,27 @@ def score_submission(data: DataDir, episodes: list[Episode], submission_path: Pa
             raise DataError(f"{submission_path}: entry {i} needs 'instr_id' and 'trajectory'") from None
         if instr_id not in by_id:
             raise DataError(f"{submission_path}: entry {i}: unknown instr_id {instr_id!r} for this dataset/split")
+        if instr_id in seen:
+            raise DataError(f"{submission_path}: entry {i} repeats instr_id {instr_id!r} (first at entry {seen[instr_id]})")
+        seen[instr_id] = i
         ep = by_id[instr_id]
+        check_reachable(data, [ep])
         graph = data.graphs[ep.scan]
-        path = [t[0] if isinstance(t, (list, tuple)) else t for t in traj]
-        for vp in path:
+        if not isinstance(traj, list) or not traj:
+            raise DataError(f"{submission_path}: entry {i} ({instr_id}): 'trajectory' must be a non-empty list")
+        path = []
+        for j, t in enumerate(traj):
+            vp = t[0] if isinstance(t, (list, tuple)) and t else t
+            if not isinstance(vp, str):
+                raise DataError(f"{submission_path}: entry {i} ({instr_id}): trajectory element {j} is {t!r}, "
+                                "not a viewpoint id or [viewpoint, heading, elevation]")
             if vp not in graph:
                 raise DataError(f"{submission_path}: entry {i} ({instr_id}): viewpoint {vp} not in scan {ep.scan}")
+            path.append(vp)
         try:
             scores.append(score_episode(graph, ep, path))
         except ValueError as exc:
             raise DataError(f"{submission_path}: entry {i}: {exc}") from None
     metrics = aggregate(scores)
-    metrics["missing"] = len(episodes) - len({s["instr_id"] for s in scores})
+    metrics["missing"] = len(episodes) - len(seen)
     return metrics, scores

@@ -3,7 +3,7 @@ import json
 import pytest
 
 from mapgpt_local.cli import main
-from mapgpt_local.runner import PREDS
+from mapgpt_local.rundir import PREDS
 
 
 def run_cli(*args):

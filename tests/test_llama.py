@@ -158,3 +158,50 @@ def test_text_only_model_refuses_images_and_unknown_vision_formats(backend, demo
         backend.complete(request)
     with pytest.raises(ModelError, match="names no vision chat handler"):
         vision_chat_handler("auto", tmp_path / "proj.gguf")
+
+
+def test_answers_do_not_depend_on_what_the_cache_held(backend, demo):
+    """The same prompts answered fresh, and after another episode's prompts filled the
+    KV cache: byte-identical at temperature 0 (prompts are evaluated in aligned chunks,
+    so a cached prefix and a fresh one went through the same batches)."""
+    from mapgpt_local.data import load_episodes
+    from tests.helpers import recorded_requests
+
+    episodes = load_episodes(demo, "demo", "demo")
+    target = [short(r) for r in recorded_requests(demo, [episodes[0]])][:4]
+    other = [short(r) for r in recorded_requests(demo, [episodes[5]])][:3]
+    fresh = []
+    for request in target:
+        backend.reset_cache()
+        fresh.append(backend.complete(request))
+    assert all(c.cached_tokens == 0 for c in fresh)
+    for request in other:
+        backend.complete(request)
+    after = [backend.complete(request) for request in target]
+    assert [c.text for c in after] == [c.text for c in fresh]
+    assert sum(c.cached_tokens for c in after) > 0  # the prefix reuse is kept
+    assert all(c.cached_tokens % 64 == 0 for c in after)
+
+
+def test_a_killed_and_resumed_run_answers_as_an_uninterrupted_one(tmp_path):
+    import json
+
+    from mapgpt_local.cli import main
+
+    args = ["run", "--limit", "3", "--quiet", "--thought-chars", "80", "--planning-chars", "40"]
+    whole, resumed = tmp_path / "whole", tmp_path / "resumed"
+    assert main([*args, "--output", str(whole)]) == 0
+    assert main([*args, "--output", str(resumed)]) == 0
+    # as if killed after the first episode: the resume runs episodes 2 and 3 in a new process
+    # state (an empty cache) where the uninterrupted run had episode 1's prompts cached
+    preds = (resumed / "preds.jsonl").read_text().splitlines(keepends=True)
+    (resumed / "preds.jsonl").write_text(preds[0])
+    for log in sorted((resumed / "episodes").glob("*.json"))[1:]:
+        log.unlink()
+    assert main([*args, "--output", str(resumed)]) == 0
+
+    def answers(run):
+        return {p.name: [s["raw"] for s in json.loads(p.read_text())["steps"]] for p in (run / "episodes").glob("*.json")}
+
+    assert answers(resumed) == answers(whole) and len(answers(whole)) == 3
+    assert (resumed / "submission.json").read_text() == (whole / "submission.json").read_text()

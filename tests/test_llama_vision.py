@@ -36,7 +36,7 @@ def vision_backend(tiny_llava):
     from mapgpt_local.llm.llama_cpp import LlamaCppBackend
 
     model, projector = tiny_llava
-    return LlamaCppBackend.from_spec(llava_spec(model), n_ctx=4096, mmproj=projector)
+    return LlamaCppBackend.from_spec(llava_spec(model), n_ctx=8192, mmproj=projector)
 
 
 def short(request, **changes):
@@ -92,7 +92,7 @@ def test_one_stage_run_with_a_projector_from_the_command_line(tiny_llava, tmp_pa
     model, projector = tiny_llava
     out = tmp_path / "run"
     assert main(["run", "--system", "one-stage", "--model", str(model), "--mmproj", str(projector),
-                 "--chat-format", "llava-1-5", "--limit", "2", "--output", str(out), "--quiet",
+                 "--chat-format", "llava-1-5", "--limit", "2", "--output", str(out), "--quiet", "--n-ctx", "8192",
                  "--thought-chars", "40", "--planning-chars", "30", "--temperature", "1.0"]) == 0
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["n"] == 2 and metrics["parse_failures"] == 0 and metrics["tokens_in_per_step"] > 0

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import json
+import math
 import os
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -67,11 +68,32 @@ class DataDir:
         sub = TASK_DIRS[task]
         return self.root / sub / f"{sub}_{split}.json"
 
+    @property
+    def bboxes_file(self) -> Path:
+        return self.root / "REVERIE" / "BBoxes.json"
+
     @cached_property
     def bboxes(self) -> dict:
-        """REVERIE ``BBoxes.json``: ``{"<scan>_<vp>": {objId: {...}}}``; empty when absent."""
-        path = self.root / "REVERIE" / "BBoxes.json"
-        return read_json(path) if path.is_file() else {}
+        """REVERIE ``BBoxes.json``: ``{"<scan>_<vp>": {objId: {"name": ..., "visible_pos": [...]}}}``;
+        empty when absent. Every entry is checked, so a malformed one is named here."""
+        path = self.bboxes_file
+        if not path.is_file():
+            return {}
+        data = read_json(path)
+        if not isinstance(data, dict):
+            raise DataError(f"{path}: expected an object keyed \"<scan>_<viewpoint>\"")
+        for key, objects in data.items():
+            if not isinstance(objects, dict):
+                raise DataError(f"{path}: entry {key!r} is not an object of objects by id")
+            for obj_id, obj in objects.items():
+                if not isinstance(obj, dict):
+                    raise DataError(f"{path}: entry {key!r}, object {obj_id!r} is not an object")
+                if not isinstance(obj.get("name", ""), str):
+                    raise DataError(f"{path}: entry {key!r}, object {obj_id!r}: 'name' is not a string")
+                visible = obj.get("visible_pos", [])
+                if not isinstance(visible, list) or not all(isinstance(v, int) for v in visible):
+                    raise DataError(f"{path}: entry {key!r}, object {obj_id!r}: 'visible_pos' is not a list of view indices")
+        return data
 
     @cached_property
     def object_viewpoints(self) -> dict[tuple[str, str], frozenset[str]]:
@@ -110,6 +132,9 @@ def _episodes_from_entry(task: str, entry: dict, source: Path, i: int, data: Dat
             raise DataError(f"{where} has no field 'objId'")
         obj_id = str(entry["objId"])
         base_id = entry.get("id", f"{path_id}_{obj_id}")
+        if not data.bboxes_file.is_file():
+            raise DataError(f"{where}: REVERIE needs {data.bboxes_file} (the objects per viewpoint that define "
+                            "success), which does not exist")
         goals = data.object_viewpoints.get((scan, obj_id), frozenset())
         if not goals:
             raise DataError(
@@ -118,6 +143,10 @@ def _episodes_from_entry(task: str, entry: dict, source: Path, i: int, data: Dat
             )
     else:
         base_id = str(path_id)
+    if isinstance(heading, bool) or not isinstance(heading, (int, float)) or not math.isfinite(heading):
+        raise DataError(f"{where}: 'heading' must be a number (radians), not {heading!r}")
+    if not isinstance(instructions, list) or not all(isinstance(t, str) for t in instructions):
+        raise DataError(f"{where}: 'instructions' must be a list of strings")
     return [
         Episode(
             id=f"{base_id}_{k}",
@@ -144,6 +173,8 @@ def load_split(data: DataDir, task: str, split: str) -> list[Episode]:
     entries = read_json(source)
     if not isinstance(entries, list):
         raise DataError(f"{source}: expected a list of paths")
+    if not entries:
+        raise DataError(f"{source}: the split file holds no paths")
     episodes: list[Episode] = []
     for i, entry in enumerate(entries):
         if not isinstance(entry, dict):

@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import functools
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..errors import MapGPTError
 from ..templating import fill
 from ..resources import resource_dir
 
@@ -24,6 +27,16 @@ class AnswerConstraint:
     thought_chars: int = 300
     distance_chars: int = 40
     planning_chars: int = 300
+
+    def __post_init__(self):
+        if not self.labels or not all(isinstance(l, str) and len(l) == 1 and "A" <= l <= "Z" for l in self.labels):
+            raise MapGPTError(f"answer constraint: option labels must be capital letters, not {self.labels!r}")
+        for name in ("thought_chars", "distance_chars", "planning_chars"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= 100_000:
+                raise MapGPTError(f"answer constraint: {name} must be an integer from 1 to 100000, not {value!r}")
+        if self.response_format not in ("text", "json"):
+            raise MapGPTError(f"answer constraint: unknown response format {self.response_format!r}")
 
     def _values(self, actions: str) -> dict[str, str]:
         return {
@@ -50,9 +63,33 @@ class AnswerConstraint:
         return {"planning"} if self.planning else set()
 
 
+GRAMMAR_FILES = ("answer.gbnf", "answer_json.gbnf", "answer.regex", "answer.schema.json")
+
+
 def _template(name: str, grammar_dir: Path | None) -> tuple[str, str]:
     path = (Path(grammar_dir) if grammar_dir else resource_dir("grammars")) / name
+    if not path.is_file():
+        raise MapGPTError(f"grammar template {path} is missing (a grammars folder needs {', '.join(GRAMMAR_FILES)})")
     return path.read_text(), str(path)
+
+
+@functools.lru_cache(maxsize=256)
+def check_gbnf(text: str, source: str) -> str:
+    """``text`` when it is a valid GBNF grammar; else a MapGPTError naming ``source``.
+
+    llama.cpp's own GBNF parser crashes (or grows without bound) on some bad
+    grammars, so every grammar is parsed by llguidance's first."""
+    try:
+        import llguidance
+    except ImportError:
+        raise MapGPTError("checking a GBNF grammar needs llguidance (pip install llguidance)") from None
+    try:
+        error = llguidance.LLMatcher.validate_grammar(llguidance.grammar_from("gbnf", text))
+    except Exception as exc:  # the converter raises ValueError, and plain Exception for unknown rules
+        error = str(exc)
+    if error:
+        raise MapGPTError(f"{source}: not a valid grammar: {error.strip().splitlines()[0]}")
+    return text
 
 
 def render_gbnf(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
@@ -62,14 +99,28 @@ def render_gbnf(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
     return fill(text, c.tags, c._values(" | ".join(f'"{l}"' for l in c.labels)), src) + "\n"
 
 
+def render_checked_gbnf(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
+    """``render_gbnf``, validated before it may reach llama.cpp's parser."""
+    name = "answer_json.gbnf" if c.response_format == "json" else "answer.gbnf"
+    return check_gbnf(render_gbnf(c, grammar_dir), str((Path(grammar_dir) if grammar_dir else resource_dir("grammars")) / name))
+
+
 def render_regex(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
     text, src = _template("answer.regex", grammar_dir)
-    return fill(text, c.tags, c._values("|".join(c.labels)), src).replace("\n", "")
+    regex = fill(text, c.tags, c._values("|".join(c.labels)), src).replace("\n", "")
+    try:
+        re.compile(regex)
+    except re.error as exc:
+        raise MapGPTError(f"{src}: not a valid regular expression once filled: {exc}") from None
+    return regex
 
 
 def render_json_schema(c: AnswerConstraint, grammar_dir: Path | None = None) -> dict:
     text, src = _template("answer.schema.json", grammar_dir)
-    return json.loads(fill(text, c.tags, c._values(", ".join(f'"{l}"' for l in c.labels)), src))
+    try:
+        return json.loads(fill(text, c.tags, c._values(", ".join(f'"{l}"' for l in c.labels)), src))
+    except json.JSONDecodeError as exc:
+        raise MapGPTError(f"{src}: not valid JSON once filled ({exc})") from None
 
 
 def render_lark(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
@@ -81,4 +132,4 @@ def render_lark(c: AnswerConstraint, grammar_dir: Path | None = None) -> str:
         # compact separators: free whitespace lets a small model pad until the token limit
         schema["x-guidance"] = {"whitespace_flexible": False, "key_separator": ": ", "item_separator": ", "}
         return llguidance.grammar_from("json_schema", json.dumps(schema))
-    return llguidance.grammar_from("gbnf", render_gbnf(c, grammar_dir))
+    return llguidance.grammar_from("gbnf", render_checked_gbnf(c, grammar_dir))

@@ -12,12 +12,15 @@ from pathlib import Path
 
 import numpy as np
 
-from ..decoding.constraint import render_gbnf, render_lark
+from ..decoding.constraint import render_checked_gbnf, render_lark
 from ..errors import ModelError
 from .base import Completion, CompletionRequest
 from .layout import completion_text, messages
 from .registry import ModelSpec
 from .sampling import (
+    PREFILL_CHUNK,
+    aligned_batches,
+    aligned_reuse,
     answer_finished,
     apply_bitmask,
     at_action_slot,
@@ -43,6 +46,9 @@ def _quiet_stderr():
 
 
 def check_gguf(path: Path) -> None:
+    if path.is_dir():
+        raise ModelError(f"{path} is a folder: the llama-cpp backend takes a .gguf file "
+                         "(a Hugging Face model folder goes with --backend transformers)")
     if not path.is_file():
         raise ModelError(f"model file {path} does not exist")
     with open(path, "rb") as fh:
@@ -200,6 +206,7 @@ class LlamaCppBackend:
     _lltokenizer: object = field(default=None, init=False, repr=False)
     _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
+    _whole_chunks: int = field(default=0, init=False, repr=False)
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance",
@@ -224,6 +231,8 @@ class LlamaCppBackend:
             raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
         backend = cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed,
                       multimodal=handler is not None)
+        if handler is None:
+            backend.prompt_text("system", "user")  # a broken chat template fails here, not in the first episode
         if handler is not None:
             _load_projector(handler, llm, projector, path)
             # Free the projector while Python can still run the handler's cleanup;
@@ -239,8 +248,12 @@ class LlamaCppBackend:
 
             eos = self.llm.detokenize([self.llm.token_eos()]).decode(errors="ignore")
             bos = self.llm.detokenize([self.llm.token_bos()]).decode(errors="ignore")
-            formatter = Jinja2ChatFormatter(template=template, eos_token=eos, bos_token=bos)
-            return formatter(messages=messages(system, user)).prompt
+            try:
+                formatter = Jinja2ChatFormatter(template=template, eos_token=eos, bos_token=bos)
+                return formatter(messages=messages(system, user)).prompt
+            except Exception as exc:  # jinja2's TemplateError, or whatever the template raises
+                raise ModelError(f"the chat template of {self.model} (tokenizer.chat_template in the GGUF) "
+                                 f"failed: {type(exc).__name__}: {exc}; pass --chat-format to use another") from None
         return completion_text(system, user)
 
     def tokenize(self, text: str) -> list[int]:
@@ -309,6 +322,7 @@ class LlamaCppBackend:
     def reset_cache(self) -> None:
         """Forget the evaluated prompt: the next one is evaluated from scratch."""
         self.llm.n_tokens = 0
+        self._whole_chunks = 0
 
     def compile_constraint(self, constraint):
         """An llguidance matcher for this answer shape and option set (cheap: the
@@ -329,10 +343,21 @@ class LlamaCppBackend:
 
     # -- generation --------------------------------------------------------
     def _prefill(self, tokens: list[int]) -> int:
-        """Evaluate ``tokens``, reusing the context's common prefix; returns its length."""
-        prefix = self._keep_prefix(reusable_prefix(self._held_tokens(), tokens, self.context_size))
-        self.llm.eval(tokens[prefix:])
+        """Evaluate ``tokens``, reusing whole cached chunks of the common prefix;
+        returns how many positions came from the cache. The answer then depends on
+        the prompt alone, not on what the context held before (``aligned_batches``)."""
+        common = reusable_prefix(self._held_tokens(), tokens, self.context_size)
+        prefix = self._keep_prefix(aligned_reuse(common, self._whole_chunks))
+        self._eval_aligned(tokens, prefix)
+        # the last position is evaluated again for its logits by llama.cpp's own sampler
+        self._whole_chunks = ((len(tokens) - 1) // PREFILL_CHUNK) * PREFILL_CHUNK
         return prefix
+
+    def _eval_aligned(self, tokens: list[int], start: int) -> None:
+        """Evaluate ``tokens[start:]`` (``start`` positions are in the context) in the
+        aligned batches."""
+        for a, b in aligned_batches(start, len(tokens)):
+            self.llm.eval(tokens[a:b])
 
     def _held_tokens(self) -> list[int]:
         return self.llm.input_ids[: self.llm.n_tokens].tolist()
@@ -369,10 +394,10 @@ class LlamaCppBackend:
                 raise ModelError(f"prompt of {positions} positions ({len(request.images)} images included) "
                                  f"does not fit the context of {self.context_size}")
             first = _chunk_text_tokens(chunks[0]) or []
-            # all of the first text chunk may be reused: an image follows it, so no logits are needed there
-            prefix = self._keep_prefix(common_prefix(self._held_tokens(), first))
-            if first[prefix:]:
-                llm.eval(first[prefix:])
+            # the first text chunk may be reused whole: an image follows it, so no logits are needed there
+            prefix = self._keep_prefix(aligned_reuse(common_prefix(self._held_tokens(), first), self._whole_chunks))
+            self._eval_aligned(first, prefix)
+            self._whole_chunks = (len(first) // PREFILL_CHUNK) * PREFILL_CHUNK
             for chunk in chunks[1 if first else 0:]:
                 tokens = _chunk_text_tokens(chunk)
                 if tokens is not None:
@@ -458,7 +483,7 @@ class LlamaCppBackend:
         create_completion finds it cached and re-evaluates only its last token."""
         from llama_cpp import LlamaGrammar
 
-        grammar = LlamaGrammar.from_string(render_gbnf(request.constraint, self.grammar_dir), verbose=False)
+        grammar = LlamaGrammar.from_string(render_checked_gbnf(request.constraint, self.grammar_dir), verbose=False)
         recorder = (_ScoreRecorder(self.llm, len(tokens), self._letter_token_ids(request.option_labels))
                     if self.action_scores else None)
         result = self.llm.create_completion(

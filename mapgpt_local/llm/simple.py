@@ -44,6 +44,14 @@ class ScriptedBackend:
             raise MapGPTError(f"{p}: malformed JSON ({exc})") from None
         if not isinstance(script, (list, dict)):
             raise MapGPTError(f"{p}: expected a list of answers or an object of lists")
+        lists = script.items() if isinstance(script, dict) else [("", script)]
+        for key, answers in lists:
+            where = f"{p}: episode {key!r}" if key else str(p)
+            if not isinstance(answers, list):
+                raise MapGPTError(f"{where}: expected a list of answer strings")
+            for i, answer in enumerate(answers):
+                if not isinstance(answer, str):
+                    raise MapGPTError(f"{where}: answer {i} is {type(answer).__name__} {answer!r}, not a string")
         return cls(script, model=str(p))
 
     def count_tokens(self, text: str) -> int:

@@ -11,6 +11,7 @@ from dataclasses import dataclass, field
 
 from ..data.episodes import Episode
 from ..decoding.constraint import AnswerConstraint
+from ..errors import EpisodeError
 from ..llm.base import Backend, Completion, CompletionRequest
 from ..observe.views import Observer
 from ..sim.env import Action, Observation, Route, Stop
@@ -242,7 +243,12 @@ class MapGPTAgent:
             user = render_user(self.templates, task, settings, smaller)
             if fits(user, attached):
                 return user, attached, what
-        return user, attached, what + ["still longer than the context after every shrink"]
+        size = self.backend.count_tokens(user) + self.backend.count_image_tokens(attached)
+        raise EpisodeError(
+            f"episode {st.episode.id}: the step-{len(st.steps)} prompt needs {size} tokens after every shrink "
+            f"({', '.join(what)}), but the context of {self.backend.context_size} leaves {budget} beside the "
+            f"system message ({st.system_tokens}) and the answer's reserve ({answer}); raise --n-ctx or lower "
+            "--thought-chars / --planning-chars")
 
     def _request(self, user: str, images: tuple, constraint: AnswerConstraint | None,
                  options: list[ActionOption]) -> CompletionRequest:

@@ -63,7 +63,11 @@ class CaptionStore:
     captions: dict
 
     @classmethod
-    def from_file(cls, path: Path | None) -> "CaptionStore":
+    def from_file(cls, path: Path | None, *, required: bool = False) -> "CaptionStore":
+        """Captions from ``path``; a missing file is an error when ``required`` (the
+        user named it), else no captions."""
+        if path is not None and required and not Path(path).is_file():
+            raise DataError(f"captions file {path} does not exist")
         if path is None or not Path(path).is_file():
             return cls({})
         try:
@@ -72,6 +76,9 @@ class CaptionStore:
             raise DataError(f"{path}: malformed JSON ({exc})") from None
         if not isinstance(data, dict):
             raise DataError(f"{path}: expected {{\"<scan>_<viewpoint>\": {{\"<view>\": caption}}}}")
+        for key, views in data.items():
+            if not isinstance(views, dict) or not all(isinstance(c, str) for c in views.values()):
+                raise DataError(f"{path}: entry {key!r} must map view indices to caption strings")
         return cls(data)
 
     def get(self, scan: str, viewpoint: str, view: int) -> str | None:
@@ -103,7 +110,9 @@ class Observer:
     def from_data(cls, data, *, captions: Path | None = None, image_root: Path | None = None) -> "Observer":
         """An observer over a data directory: its BBoxes objects, ``captions`` (default
         ``<data>/captions.json`` when present) and, for the one-stage system, ``image_root``."""
-        return cls(ObjectIndex(data.bboxes), CaptionStore.from_file(captions or data.root / "captions.json"),
+        captions_store = (CaptionStore.from_file(captions, required=True) if captions is not None
+                          else CaptionStore.from_file(data.root / "captions.json"))
+        return cls(ObjectIndex(data.bboxes), captions_store,
                    ImageStore(Path(image_root)) if image_root is not None else None)
 
     def describe(self, scan: str, viewpoint: str, view: int) -> ViewDescription:

@@ -89,7 +89,12 @@ class NavGraph:
 
 
 def _translation(pose: list[float]) -> tuple[float, float, float]:
-    return (float(pose[3]), float(pose[7]), float(pose[11]))
+    if not isinstance(pose, list) or len(pose) != 16:
+        raise ValueError("'pose' is not a list of 16 numbers")
+    values = (pose[3], pose[7], pose[11])
+    if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in values):
+        raise ValueError(f"'pose' translation {list(values)!r} is not numeric")
+    return tuple(float(v) for v in values)
 
 
 def parse_connectivity(scan: str, records: list[dict], source: str = "<memory>") -> NavGraph:
@@ -101,8 +106,8 @@ def parse_connectivity(scan: str, records: list[dict], source: str = "<memory>")
         try:
             if rec["included"]:
                 positions[rec["image_id"]] = _translation(rec["pose"])
-        except (KeyError, IndexError, TypeError) as exc:
-            raise DataError(f"{source}: record {i} is malformed ({exc!r})") from None
+        except (KeyError, IndexError, TypeError, ValueError) as exc:
+            raise DataError(f"{source}: record {i} is malformed ({exc})") from None
     g = nx.Graph()
     g.add_nodes_from(positions)
     for i, rec in enumerate(records):

@@ -1,0 +1,200 @@
+"""A run directory's files, written so that no finished episode can be lost.
+
+- Every whole-file write goes to a temporary file in the same directory that then
+  replaces the target (``os.replace``): a kill or a full disk leaves the old file
+  or the new one, never half of either.
+- ``preds.jsonl`` is only appended to; it is rewritten (atomically) only to drop
+  a last line that an interrupted append cut short.
+- One process at a time: ``lock()`` holds an exclusive ``flock`` on ``.lock``
+  (released by the kernel when the process dies, so a killed run never leaves a
+  stale lock); a second process gets an error naming the holder's pid.
+- The run's identity (``config.json``) must match on resume, key by key.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import fcntl
+import json
+import math
+import os
+import sys
+from pathlib import Path
+
+from .errors import MapGPTError
+
+PREDS = "preds.jsonl"
+FAILURES = "failures.jsonl"
+EPISODES = "episodes"
+SUBMISSION = "submission.json"
+METRICS = "metrics.json"
+CONFIG = "config.json"
+LOCK = ".lock"
+
+
+class RunDirError(MapGPTError):
+    """A run directory that cannot be used as asked."""
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "w") as fh:
+            fh.write(text)
+            fh.flush()
+            os.fsync(fh.fileno())
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        if isinstance(exc, OSError):
+            raise RunDirError(f"could not write {path} ({exc.strerror or exc}); the previous version is intact") from None
+        raise
+
+
+def finite(value):
+    """``value`` with every non-finite float replaced by None, so that the JSON is
+    strict (``Infinity`` and ``NaN`` are not JSON)."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: finite(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [finite(v) for v in value]
+    return value
+
+
+def dump_json(obj, **kw) -> str:
+    return json.dumps(finite(obj), allow_nan=False, **kw)
+
+
+def atomic_write_json(path: Path, obj, **kw) -> None:
+    atomic_write_text(path, dump_json(obj, **kw) + "\n")
+
+
+def episode_log_path(output: Path, instr_id: str) -> Path:
+    return Path(output) / EPISODES / f"{instr_id.replace('/', '_')}.json"
+
+
+def read_jsonl_rows(path: Path, *, key: str = "instr_id") -> tuple[dict[str, dict], bool]:
+    """Rows of a JSONL run file by ``key``, and whether its last line was cut short
+    (an interrupted append, dropped with a warning). Any other bad line is an error
+    naming the file and line."""
+    rows: dict[str, dict] = {}
+    if not path.is_file():
+        return rows, False
+    text = path.read_text()
+    lines = text.split("\n")
+    cut = False
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            if i == len(lines) - 1:  # no newline after it: the append was cut short
+                print(f"warning: {path}: dropping a truncated last line (an interrupted write)", file=sys.stderr)
+                cut = True
+                continue
+            raise RunDirError(f"{path}: line {i + 1} is not valid JSON") from None
+        if not isinstance(row, dict) or not isinstance(row.get(key), str):
+            raise RunDirError(f"{path}: line {i + 1} has no {key!r} string")
+        if row[key] in rows:
+            raise RunDirError(f"{path}: line {i + 1} repeats {key} {row[key]!r} (two processes wrote this run?)")
+        rows[row[key]] = row
+    # a whole last row without its newline still needs one before the next append
+    return rows, cut or (bool(text) and not text.endswith("\n"))
+
+
+class RunDir:
+    """One run's directory."""
+
+    def __init__(self, path: Path):
+        self.path = Path(path)
+        if self.path.exists() and not self.path.is_dir():
+            raise RunDirError(f"--output {self.path} is a file, not a run directory")
+        self._lock_fh = None
+
+    def file(self, name: str) -> Path:
+        return self.path / name
+
+    @contextlib.contextmanager
+    def lock(self):
+        """Hold the directory for this process for the duration of the block."""
+        self.path.mkdir(parents=True, exist_ok=True)
+        fh = open(self.file(LOCK), "a+")
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "unknown"
+            fh.close()
+            raise RunDirError(f"{self.path} is in use by another run (process {holder}); "
+                              "wait for it to finish or choose another --output") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        self._lock_fh = fh
+        try:
+            yield self
+        finally:
+            self._lock_fh = None
+            fh.close()  # closing releases the flock
+
+    # -- identity ---------------------------------------------------------
+    def check_identity(self, config: dict) -> None:
+        """Write ``config.json`` for a new run; for an existing one, refuse any
+        difference, naming every key that differs."""
+        path = self.file(CONFIG)
+        if not path.exists():
+            atomic_write_json(path, config, indent=2, sort_keys=True)
+            return
+        try:
+            old = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run, so this directory cannot be "
+                              "resumed: use a new --output") from None
+        if not isinstance(old, dict):
+            raise RunDirError(f"{path} is not a JSON object; use a new --output")
+        keys = sorted(set(old) | set(config))
+        diff = [k for k in keys if old.get(k) != config.get(k)]
+        if diff:
+            shown = "; ".join(f"{k}: {_short(old.get(k))} -> {_short(config.get(k))}" for k in diff)
+            raise RunDirError(f"{self.path} holds a run with other settings ({shown}); use a new --output directory")
+
+    # -- predictions ------------------------------------------------------
+    def finished(self) -> dict[str, dict]:
+        """Finished episodes; a cut-short last line is dropped by an atomic rewrite."""
+        path = self.file(PREDS)
+        rows, cut = read_jsonl_rows(path)
+        if cut:
+            atomic_write_text(path, "".join(dump_json(r) + "\n" for r in rows.values()))
+        return rows
+
+    def append(self, name: str, row: dict) -> None:
+        try:
+            with open(self.file(name), "a") as fh:
+                fh.write(dump_json(row) + "\n")
+                fh.flush()
+                os.fsync(fh.fileno())
+        except OSError as exc:
+            raise RunDirError(f"could not append to {self.file(name)} ({exc.strerror or exc}); the episodes "
+                              "before this one are intact, and a resume drops the cut-short line") from None
+
+    def write_episode_log(self, row: dict) -> None:
+        """Move an agent's bulky per-step record (prompts, raw outputs) out of the preds row."""
+        agent = row.get("agent") or {}
+        if "steps" not in agent:
+            return
+        log = {"instr_id": row["instr_id"], "scan": row["scan"], "system": agent.pop("system", ""),
+               "steps": agent.pop("steps")}
+        path = episode_log_path(self.path, row["instr_id"])
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(path, log, indent=1)
+
+
+def _short(value, limit: int = 60) -> str:
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
