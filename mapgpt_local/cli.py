@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -34,6 +33,17 @@ def bounded(kind, low=None, high=None):
     return parse
 
 
+def shard_spec(text: str) -> tuple[int, int]:
+    """``I/K``: the I-th (1-based) of K shards."""
+    try:
+        index, shards = (int(x) for x in text.split("/"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not I/K (for example 2/4)") from None
+    if shards < 1 or not 1 <= index <= shards:
+        raise argparse.ArgumentTypeError(f"{text!r}: need 1 <= I <= K")
+    return index, shards
+
+
 POSITIVE = bounded(int, 1)
 SEED = bounded(int, 0, 2**31 - 1)  # llama.cpp reads a negative seed as "random"
 
@@ -55,6 +65,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
     run.add_argument("--seed", type=SEED, default=0)
     run.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
+    run.add_argument("--shard", type=shard_spec, default=None, metavar="I/K",
+                     help="run the I-th of K parts of the selected episodes (by episode id; combine with merge)")
     run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
     run.add_argument("--max-actions", type=POSITIVE, default=15)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -95,6 +107,10 @@ def build_parser() -> argparse.ArgumentParser:
     score.add_argument("submission", type=Path)
     score.add_argument("--per-episode", type=Path, default=None, help="also write per-episode scores (JSONL)")
 
+    merge = sub.add_parser("merge", help="combine the shard directories of one run (run --shard I/K)")
+    merge.add_argument("run_dirs", type=Path, nargs="+")
+    merge.add_argument("--output", type=Path, required=True, help="a new run directory for the merged run")
+
     replay = sub.add_parser("replay", help="reprint a MapGPT episode step by step")
     replay.add_argument("run_dir", type=Path)
     replay.add_argument("instr_id", nargs="?", default=None, help="episode id (default: the first in the run)")
@@ -118,16 +134,19 @@ def print_metrics(metrics: dict, out=None) -> None:
 
 
 def cmd_run(args) -> int:
-    from .data import DataDir, default_data_dir, load_episodes, sample_episodes
-    from .factory import build_agent, run_identity
+    from .data import DataDir, default_data_dir, shard_episodes
+    from .factory import build_agent, run_identity, select_episodes
 
     data = DataDir(args.data_dir or default_data_dir())
     split = default_split(args.dataset, args.split)
-    episodes = sample_episodes(load_episodes(data, args.dataset, split), sample=args.sample,
-                               per_scene=args.per_scene, seed=args.seed, limit=args.limit)
-    if not episodes:
-        raise MapGPTError("no episodes selected")
-    output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}-{time.strftime('%Y%m%d-%H%M%S')}"
+    episodes = select_episodes(data, args.dataset, split, sample=args.sample, per_scene=args.per_scene,
+                               seed=args.seed, limit=args.limit)
+    if args.shard:
+        episodes = shard_episodes(episodes, *args.shard)
+        if not episodes:
+            raise MapGPTError(f"shard {args.shard[0]}/{args.shard[1]} holds none of the selected episodes")
+    shard = f"-shard{args.shard[0]}of{args.shard[1]}" if args.shard else ""
+    output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}{shard}-{time.strftime('%Y%m%d-%H%M%S')}"
     from .rundir import RunDir
 
     RunDir(output)  # a bad --output is refused before a model is loaded
@@ -144,17 +163,31 @@ def cmd_run(args) -> int:
 
 def cmd_score(args) -> int:
     from .data import DataDir, default_data_dir, load_episodes
+    from .rundir import dump_json
     from .runner import score_submission
 
     data = DataDir(args.data_dir or default_data_dir())
     episodes = load_episodes(data, args.dataset, default_split(args.dataset, args.split))
     metrics, scores = score_submission(data, episodes, args.submission)
     if args.per_episode:
-        args.per_episode.write_text("".join(json.dumps(s) + "\n" for s in scores))
+        args.per_episode.write_text("".join(dump_json(s) + "\n" for s in scores))
     print_metrics(metrics)
     if metrics["missing"]:
         print(f"  ({metrics['missing']} episodes of the split are not in the submission; scored the {metrics['n']} that are)")
-    print(json.dumps(metrics))
+    print(dump_json(metrics))
+    return 0
+
+
+def cmd_merge(args) -> int:
+    from .merge import merge_runs
+
+    metrics = merge_runs(args.run_dirs, args.output)
+    print(f"merged {len(args.run_dirs)} directories into {args.output}:")
+    print_metrics(metrics)
+    if metrics.get("missing"):
+        shards = metrics.get("shards", {})
+        lacking = f" (shards {', '.join(map(str, shards['missing']))} of {shards['of']} not given)" if shards.get("missing") else ""
+        print(f"  {metrics['missing']} selected episodes are not finished in these directories{lacking}")
     return 0
 
 
@@ -180,7 +213,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         args = parser.parse_args(["run", *argv])
     try:
-        return {"run": cmd_run, "score": cmd_score, "replay": cmd_replay, "models": cmd_models}[args.command](args)
+        return {"run": cmd_run, "score": cmd_score, "merge": cmd_merge, "replay": cmd_replay,
+                "models": cmd_models}[args.command](args)
     except MapGPTError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -159,4 +159,15 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["script_digest"] = file_digest(args.script) if args.script else None
         if agent is not None:
             config["context_size"] = agent.backend.context_size
-    return config
+    return json.loads(json.dumps(config))  # as config.json will read back (tuples become lists)
+
+
+def select_episodes(data: DataDir, dataset: str, split: str, *, sample=None, per_scene=None, seed=0, limit=None):
+    """The episodes a run's selection options pick, in order (shards aside)."""
+    from .data import load_episodes, sample_episodes
+
+    episodes = sample_episodes(load_episodes(data, dataset, split), sample=sample, per_scene=per_scene,
+                               seed=seed, limit=limit)
+    if not episodes:
+        raise MapGPTError(f"no episodes selected from {dataset} {split} in {data.root}")
+    return episodes

@@ -74,6 +74,22 @@ def test_cached_and_fresh_logits_agree(text_backend, demo):
     assert reused == fresh
 
 
+def test_answers_do_not_depend_on_what_the_cache_held(text_backend, demo):
+    """The same prompts answered fresh and after other prompts: identical, with whole
+    64-token chunks reused."""
+    requests = varied_requests(demo, 50)
+    target, other = requests[10:13], requests[30:33]
+    fresh = []
+    for request in target:
+        text_backend.reset_cache()
+        fresh.append(text_backend.complete(request).text)
+    for request in other:
+        text_backend.complete(request)
+    after = [text_backend.complete(request) for request in target]
+    assert [c.text for c in after] == fresh
+    assert all(c.cached_tokens % 64 == 0 for c in after) and sum(c.cached_tokens for c in after) > 0
+
+
 def test_sliding_window_cache_resumes_from_a_checkpoint(tmp_path, demo):
     """Gemma 3's cache cannot be cut back; the backend keeps a copy of it after the
     part of the prompt that steps share, and answers exactly as a fresh pass does."""
@@ -87,7 +103,7 @@ def test_sliding_window_cache_resumes_from_a_checkpoint(tmp_path, demo):
     reused = [backend.complete(r) for r in requests]
     assert backend._uncroppable  # the crop really failed: this is the checkpoint path
     assert reused[0].cached_tokens == reused[1].cached_tokens == 0
-    assert all(c.cached_tokens > 0 for c in reused[2:])
+    assert all(c.cached_tokens > 0 and c.cached_tokens % 64 == 0 for c in reused[2:])
     assert all(c.cached_tokens < c.tokens_in for c in reused)
     for request, answer in zip(requests, reused):
         fresh = backend_for(backend.model).complete(request)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import random
 from collections import defaultdict
 
@@ -39,3 +40,17 @@ def sample_episodes(
     if limit is not None:
         chosen = chosen[:limit]
     return chosen
+
+
+def shard_of(episode_id: str, shards: int) -> int:
+    """The shard (1..``shards``) an episode belongs to: a hash of its id, so the same
+    on every machine and whatever else is selected."""
+    digest = hashlib.sha256(episode_id.encode()).digest()
+    return int.from_bytes(digest[:8], "big") % shards + 1
+
+
+def shard_episodes(episodes: list[Episode], index: int, shards: int) -> list[Episode]:
+    """The ``index``-th of ``shards`` parts of ``episodes`` (1-based), in their order."""
+    if not 1 <= index <= shards:
+        raise ValueError(f"shard {index}/{shards}: the index must be from 1 to {shards}")
+    return [ep for ep in episodes if shard_of(ep.id, shards) == index]

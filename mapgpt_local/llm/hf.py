@@ -18,6 +18,9 @@ from .base import Completion, CompletionRequest
 from .layout import completion_text
 from .registry import ModelSpec
 from .sampling import (
+    PREFILL_CHUNK,
+    aligned_batches,
+    aligned_reuse,
     answer_finished,
     apply_bitmask,
     at_action_slot,
@@ -81,6 +84,7 @@ class TransformersBackend:
     _cache_kwarg: str | None = field(default=None, init=False, repr=False)
     _enders: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
+    _whole_chunks: int = field(default=0, init=False, repr=False)
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False) -> "TransformersBackend":
@@ -170,6 +174,7 @@ class TransformersBackend:
     def reset_cache(self) -> None:
         """Forget every cached prompt state: the next prompt is evaluated from scratch."""
         self._past, self._checkpoint, self._held, self._last_prompt = None, None, [], []
+        self._whole_chunks = 0
 
     def compile_constraint(self, c):
         """The outlines-core index for this answer shape and option set, built on first
@@ -230,28 +235,34 @@ class TransformersBackend:
     def _prefill(self, inputs):
         """First forward pass; text prompts reuse what a KV cache already holds.
 
-        Caches that can be cut back (most) are cropped to the common prefix. Those
-        that cannot (Gemma 3's sliding-window layers keep only the last window) get
-        a checkpoint instead: the prompt is evaluated in two parts, split where it
-        stops agreeing with the previous prompt (the task description and
-        instruction, within an episode), and a copy of the cache after the first
-        part is kept for the next prompt that starts the same way.
+        Prompts are evaluated in batches cut at multiples of ``PREFILL_CHUNK``, and a
+        cache is reused in whole chunks only (``sampling.aligned_batches``), so an
+        answer does not depend on what was cached before. Caches that can be cut
+        back (most) are cropped to the reusable prefix. Those that cannot (Gemma 3's
+        sliding-window layers keep only the last window) get a checkpoint instead: a
+        copy of the cache at the last chunk boundary before the prompt stops agreeing
+        with the previous one (the task description and instruction, within an
+        episode), kept for the next prompt that starts the same way.
         """
         ids = inputs["input_ids"][0].tolist()
-        prefix = reusable_prefix(self._held, ids, self.context_size)
+        common = reusable_prefix(self._held, ids, self.context_size)
         extra = {k: v for k, v in inputs.items() if k not in ("input_ids", "attention_mask")}
-        start = 0 if "pixel_values" in inputs else self._resume(ids, prefix)
+        start = 0 if "pixel_values" in inputs else self._resume(ids, aligned_reuse(common, self._whole_chunks))
         if start == 0:
             self._past = None
         cached = start
-        if self._uncroppable and not extra:
-            split = reusable_prefix(self._last_prompt, ids, self.context_size)
-            if split > start:
-                self._forward(inputs["input_ids"][:, start:split])
-                self._checkpoint = (ids[:split], copy.deepcopy(self._past))
-                start = split
-        logits = self._forward(inputs["input_ids"][:, start:], **extra)
+        if extra:  # images: one pass over the whole prompt, every time
+            logits = self._forward(inputs["input_ids"], **extra)
+        else:
+            split = len(ids)
+            if self._uncroppable:
+                split = max(start, aligned_reuse(reusable_prefix(self._last_prompt, ids, self.context_size), len(ids)))
+            for a, b in aligned_batches(start, len(ids)):
+                logits = self._forward(inputs["input_ids"][:, a:b])
+                if b == split and split < len(ids):
+                    self._checkpoint = (ids[:split], copy.deepcopy(self._past))
         self._held, self._last_prompt = ids, ids
+        self._whole_chunks = 0 if extra else (len(ids) // PREFILL_CHUNK) * PREFILL_CHUNK
         return logits, cached, len(ids)
 
     def _resume(self, ids: list[int], prefix: int) -> int:

@@ -206,6 +206,7 @@ class LlamaCppBackend:
     _lltokenizer: object = field(default=None, init=False, repr=False)
     _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
+    prefill_chunk: int | None = PREFILL_CHUNK  # None: reuse any prefix (answers then depend on the cache)
     _whole_chunks: int = field(default=0, init=False, repr=False)
 
     @classmethod
@@ -347,16 +348,20 @@ class LlamaCppBackend:
         returns how many positions came from the cache. The answer then depends on
         the prompt alone, not on what the context held before (``aligned_batches``)."""
         common = reusable_prefix(self._held_tokens(), tokens, self.context_size)
-        prefix = self._keep_prefix(aligned_reuse(common, self._whole_chunks))
+        if self.prefill_chunk is None:  # any common prefix, the rest in one go: for measurements only
+            prefix = self._keep_prefix(common)
+            self.llm.eval(tokens[prefix:])
+            return prefix
+        prefix = self._keep_prefix(aligned_reuse(common, self._whole_chunks, self.prefill_chunk))
         self._eval_aligned(tokens, prefix)
         # the last position is evaluated again for its logits by llama.cpp's own sampler
-        self._whole_chunks = ((len(tokens) - 1) // PREFILL_CHUNK) * PREFILL_CHUNK
+        self._whole_chunks = ((len(tokens) - 1) // self.prefill_chunk) * self.prefill_chunk
         return prefix
 
     def _eval_aligned(self, tokens: list[int], start: int) -> None:
         """Evaluate ``tokens[start:]`` (``start`` positions are in the context) in the
         aligned batches."""
-        for a, b in aligned_batches(start, len(tokens)):
+        for a, b in aligned_batches(start, len(tokens), self.prefill_chunk or PREFILL_CHUNK):
             self.llm.eval(tokens[a:b])
 
     def _held_tokens(self) -> list[int]:
@@ -395,9 +400,10 @@ class LlamaCppBackend:
                                  f"does not fit the context of {self.context_size}")
             first = _chunk_text_tokens(chunks[0]) or []
             # the first text chunk may be reused whole: an image follows it, so no logits are needed there
-            prefix = self._keep_prefix(aligned_reuse(common_prefix(self._held_tokens(), first), self._whole_chunks))
+            chunk = self.prefill_chunk or PREFILL_CHUNK
+            prefix = self._keep_prefix(aligned_reuse(common_prefix(self._held_tokens(), first), self._whole_chunks, chunk))
             self._eval_aligned(first, prefix)
-            self._whole_chunks = (len(first) // PREFILL_CHUNK) * PREFILL_CHUNK
+            self._whole_chunks = (len(first) // chunk) * chunk
             for chunk in chunks[1 if first else 0:]:
                 tokens = _chunk_text_tokens(chunk)
                 if tokens is not None:

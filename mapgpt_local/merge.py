@@ -1,0 +1,117 @@
+"""Combine the shard directories of one run into a single run directory.
+
+``mapgpt-local run --shard I/K`` runs one part of the selected episodes; every
+shard's ``config.json`` is the same identity but for ``shard``. ``merge`` checks
+that, puts the finished episodes back in the selection's order and writes the
+submission and metrics a single run would have written.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from .data import DataDir
+from .errors import MapGPTError
+from .metrics import aggregate
+from .rundir import (CONFIG, FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json,
+                     atomic_write_text, dump_json, episode_log_path, read_jsonl_rows)
+
+SHARD_KEY = "shard"
+
+
+def _config(run_dir: Path) -> dict:
+    path = run_dir / CONFIG
+    try:
+        config = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise MapGPTError(f"{run_dir}: no {CONFIG}; not a run directory") from None
+    except json.JSONDecodeError as exc:
+        raise MapGPTError(f"{path}: malformed JSON ({exc})") from None
+    if not isinstance(config, dict):
+        raise MapGPTError(f"{path}: not a JSON object")
+    return config
+
+
+def merge_runs(run_dirs: list[Path], output: Path) -> dict:
+    """Merge ``run_dirs`` (shards of one run, or resumable parts of it) into ``output``;
+    returns the merged metrics. Refuses mixed settings, naming the keys that differ,
+    and an episode finished in two of them."""
+    from .factory import select_episodes
+    from .mapgpt.agent import summarize_runs
+
+    if not run_dirs:
+        raise MapGPTError("merge needs at least one run directory")
+    configs = [_config(Path(d)) for d in run_dirs]
+    base = {k: v for k, v in configs[0].items() if k != SHARD_KEY}
+    for d, config in zip(run_dirs[1:], configs[1:]):
+        other = {k: v for k, v in config.items() if k != SHARD_KEY}
+        diff = sorted(k for k in set(base) | set(other) if base.get(k) != other.get(k))
+        if diff:
+            raise MapGPTError(f"{d} was run with other settings than {run_dirs[0]} ({', '.join(diff)}): "
+                              "only shards of one run can be merged")
+    shards = {tuple(c[SHARD_KEY]) if c.get(SHARD_KEY) else None for c in configs}
+    counts = {s[1] for s in shards if s}
+    if len(counts) > 1:
+        raise MapGPTError(f"the directories split the run into different numbers of shards ({sorted(counts)})")
+
+    data = DataDir(base["data_dir"])
+    episodes = select_episodes(data, base["dataset"], base["split"], sample=base.get("sample"),
+                               per_scene=base.get("per_scene"), seed=base.get("seed", 0), limit=base.get("limit"))
+    rows: dict[str, dict] = {}
+    failures: dict[str, dict] = {}
+    source: dict[str, Path] = {}
+    for d in map(Path, run_dirs):
+        finished, _ = read_jsonl_rows(d / PREDS)
+        for instr_id, row in finished.items():
+            if instr_id in rows:
+                raise MapGPTError(f"episode {instr_id} is finished in both {source[instr_id]} and {d}")
+            rows[instr_id], source[instr_id] = row, d
+        failed, _ = read_jsonl_rows(d / FAILURES)
+        failures.update(failed)
+    known = {ep.id for ep in episodes}
+    stray = sorted(set(rows) - known)
+    if stray:
+        raise MapGPTError(f"{source[stray[0]]} holds episode {stray[0]}, which this run's selection does not include")
+
+    out = RunDir(output)
+    with out.lock():
+        if out.file(PREDS).exists():
+            raise MapGPTError(f"{output} already holds a run; merge into a new directory")
+        merged_config = {**base, "merged_from": [str(Path(d).resolve()) for d in run_dirs]}
+        atomic_write_json(out.file(CONFIG), merged_config, indent=2, sort_keys=True)
+        ordered = [rows[ep.id] for ep in episodes if ep.id in rows]
+        atomic_write_text(out.file(PREDS), "".join(dump_json(r) + "\n" for r in ordered))
+        for row in ordered:
+            log = episode_log_path(source[row["instr_id"]], row["instr_id"])
+            if log.is_file():
+                target = episode_log_path(output, row["instr_id"])
+                target.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(log, target)
+        remaining = {k: v for k, v in failures.items() if k not in rows}
+        if remaining:
+            atomic_write_text(out.file(FAILURES), "".join(dump_json(f) + "\n" for f in remaining.values()))
+        atomic_write_json(out.file(SUBMISSION), [{"instr_id": r["instr_id"], "trajectory": r["trajectory"]}
+                                                 for r in ordered])
+        metrics = aggregate([r["scores"] for r in ordered])
+        if base.get("agent") == "mapgpt":
+            metrics.update(summarize_runs(ordered))
+        metrics["failed"] = len(remaining)
+        metrics["wall_seconds"] = round(sum(_wall(Path(d)) for d in run_dirs), 3)
+        metrics["missing"] = len(episodes) - len(ordered)
+        if shards != {None}:
+            k = next(iter(counts))
+            present = sorted(s[0] for s in shards if s)
+            metrics["shards"] = {"of": k, "present": present,
+                                 "missing": [i for i in range(1, k + 1) if i not in present]}
+        atomic_write_json(out.file(METRICS), metrics, indent=2)
+    return metrics
+
+
+def _wall(run_dir: Path) -> float:
+    try:
+        return float(json.loads((run_dir / METRICS).read_text()).get("wall_seconds") or 0.0)
+    except (OSError, ValueError, AttributeError):
+        return 0.0
+
