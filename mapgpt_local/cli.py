@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -111,6 +112,26 @@ def build_parser() -> argparse.ArgumentParser:
     merge.add_argument("run_dirs", type=Path, nargs="+")
     merge.add_argument("--output", type=Path, required=True, help="a new run directory for the merged run")
 
+    report = sub.add_parser("report", help="runs side by side: the paper's columns, intervals, paired differences")
+    report.add_argument("run_dirs", type=Path, nargs="+")
+    report.add_argument("--format", default="md", choices=["md", "csv", "json"])
+    report.add_argument("--output", type=Path, default=None, help="write here instead of printing")
+    report.add_argument("--plot", type=Path, default=None, help="also a PNG of SR and SPL per run with intervals")
+    report.add_argument("--bootstrap", type=bounded(int, 100), default=2000, help="bootstrap resamples")
+    report.add_argument("--seed", type=SEED, default=0, help="bootstrap seed")
+
+    plot = sub.add_parser("plot", help="PNG pictures of a run's episodes on their navigation graph")
+    plot.add_argument("run_dir", type=Path)
+    plot.add_argument("instr_ids", nargs="*", help="episode ids (default: every episode of the run)")
+    plot.add_argument("--grid", action="store_true", help="also one page with every episode")
+    plot.add_argument("--output", type=Path, required=True, help="folder for the PNG files")
+    plot.add_argument("--data-dir", type=Path, default=None, help="the run's data directory, if it moved")
+
+    view = sub.add_parser("view", help="one self-contained HTML page to browse a run")
+    view.add_argument("run_dir", type=Path)
+    view.add_argument("--output", type=Path, default=None, help="HTML file (default: RUN_DIR/view.html)")
+    view.add_argument("--data-dir", type=Path, default=None, help="the run's data directory, if it moved")
+
     replay = sub.add_parser("replay", help="reprint a MapGPT episode step by step")
     replay.add_argument("run_dir", type=Path)
     replay.add_argument("instr_id", nargs="?", default=None, help="episode id (default: the first in the run)")
@@ -191,6 +212,61 @@ def cmd_merge(args) -> int:
     return 0
 
 
+def run_episodes(run_dir: Path, data_dir: Path | None):
+    """The data directory and the episodes (by id) of a finished run, from its config.json."""
+    from .data import DataDir, load_episodes
+    from .rundir import CONFIG
+
+    try:
+        config = json.loads((Path(run_dir) / CONFIG).read_text())
+    except FileNotFoundError:
+        raise MapGPTError(f"{run_dir}: no {CONFIG}; not a run directory") from None
+    except json.JSONDecodeError as exc:
+        raise MapGPTError(f"{Path(run_dir) / CONFIG}: malformed JSON ({exc})") from None
+    data = DataDir(data_dir or config.get("data_dir") or ".")
+    episodes = load_episodes(data, config.get("dataset", "demo"), config.get("split") or "demo")
+    return data, {ep.id: ep for ep in episodes}
+
+
+def cmd_report(args) -> int:
+    from .report import RENDERERS, build_report
+
+    report = build_report(args.run_dirs, samples=args.bootstrap, seed=args.seed)
+    text = RENDERERS[args.format](report)
+    if args.output:
+        from .rundir import atomic_write_text
+
+        atomic_write_text(args.output, text)
+        print(f"wrote {args.output}", file=sys.stderr)
+    else:
+        print(text, end="")
+    if args.plot:
+        from .plots import plot_summary
+
+        print(f"wrote {plot_summary(report, args.plot)}", file=sys.stderr)
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plots import plot_run
+
+    data, episodes = run_episodes(args.run_dir, args.data_dir)
+    written = plot_run(args.run_dir, data, episodes, args.instr_ids, args.output, grid=args.grid)
+    print(f"wrote {len(written)} pictures to {args.output}")
+    return 0
+
+
+def cmd_view(args) -> int:
+    from .rundir import atomic_write_text
+    from .view import render_view
+
+    data, episodes = run_episodes(args.run_dir, args.data_dir)
+    target = args.output or Path(args.run_dir) / "view.html"
+    atomic_write_text(target, render_view(args.run_dir, data, episodes))
+    print(f"wrote {target}")
+    return 0
+
+
 def cmd_replay(args) -> int:
     from .replay import replay
 
@@ -213,8 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         args = parser.parse_args(["run", *argv])
     try:
-        return {"run": cmd_run, "score": cmd_score, "merge": cmd_merge, "replay": cmd_replay,
-                "models": cmd_models}[args.command](args)
+        commands = {"run": cmd_run, "score": cmd_score, "merge": cmd_merge, "report": cmd_report, "plot": cmd_plot,
+                    "view": cmd_view, "replay": cmd_replay, "models": cmd_models}
+        return commands[args.command](args)
     except MapGPTError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -138,7 +138,8 @@ def test_task_description_is_reused_across_steps_with_images(vision_backend, dem
     assert answers[0].cached_tokens == 0
     assert all(0 < a.cached_tokens < a.tokens_in for a in answers[1:])
     system_tokens = vision_backend.count_tokens(steps[0].system)
-    assert all(a.cached_tokens >= system_tokens for a in answers[1:])
+    # whole 64-position chunks of it (see sampling.aligned_batches)
+    assert all(a.cached_tokens >= system_tokens - 64 and a.cached_tokens % 64 == 0 for a in answers[1:])
     for request, answer in zip(steps[1:], answers[1:]):
         vision_backend.reset_cache()
         assert vision_backend.complete(request).text == answer.text

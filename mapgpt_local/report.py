@@ -1,0 +1,187 @@
+"""Runs side by side: the paper's table columns, bootstrap intervals, paired differences.
+
+``mapgpt-local report RUN_DIR [RUN_DIR ...]`` reads each run's ``config.json`` and
+``preds.jsonl`` (so any finished or merged run can be re-reported), keeps the
+episodes every run finished, and writes one row per run: NE, OSR, SR, SPL, nDTW,
+backtracking ratio, correction rate, tokens in/out per step, seconds per step and
+parse failures, with the settings that differ between the runs as columns.
+
+Intervals are 95% percentile bootstraps over episodes (seeded). When runs share
+episodes, each run after the first gets the paired difference to the first run
+(per episode, then averaged) and its interval: a difference whose interval
+excludes 0 is significant at that level.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import MapGPTError
+from .metrics import aggregate
+from .rundir import CONFIG, PREDS, dump_json, read_jsonl_rows
+
+INTERVAL_KEYS = ("sr", "osr", "spl")
+SHOWN = ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate", "tokens_in_per_step",
+         "tokens_out_per_step", "seconds_per_step", "parse_failures")
+HEADERS = {"ne": "NE", "osr": "OSR", "sr": "SR", "spl": "SPL", "ndtw": "nDTW", "backtrack_ratio": "Backtrack",
+           "correction_rate": "Correction", "tokens_in_per_step": "Tokens in/step",
+           "tokens_out_per_step": "Tokens out/step", "seconds_per_step": "s/step", "parse_failures": "Parse fail."}
+# identity keys that say nothing a reader compares runs by
+QUIET_KEYS = {"merged_from", "data_files", "bboxes", "prompt_files", "grammar_files", "completion_layout",
+              "model_digest", "captions_file", "script_digest", "mmproj_digest", "version", "shard"}
+
+
+@dataclass
+class Run:
+    path: Path
+    config: dict
+    rows: dict[str, dict]
+    label: str = ""
+
+    @classmethod
+    def load(cls, path: Path) -> "Run":
+        path = Path(path)
+        if not path.is_dir():
+            raise MapGPTError(f"{path} is not a run directory")
+        try:
+            config = json.loads((path / CONFIG).read_text())
+        except FileNotFoundError:
+            config = {}
+        except json.JSONDecodeError as exc:
+            raise MapGPTError(f"{path / CONFIG}: malformed JSON ({exc})") from None
+        rows, _ = read_jsonl_rows(path / PREDS)
+        if not rows:
+            raise MapGPTError(f"{path}: no finished episodes ({PREDS} missing or empty)")
+        return cls(path, config, rows, path.name)
+
+
+def bootstrap_interval(values: np.ndarray, rng: np.random.Generator, samples: int) -> tuple[float, float]:
+    """95% percentile interval of the mean of ``values`` over episode resamples."""
+    if len(values) == 0:
+        return (0.0, 0.0)
+    idx = rng.integers(0, len(values), size=(samples, len(values)))
+    means = values[idx].mean(axis=1)
+    low, high = np.percentile(means, [2.5, 97.5])
+    return float(low), float(high)
+
+
+def agent_figures(rows: list[dict]) -> dict:
+    agents = [r.get("agent") or {} for r in rows]
+    calls = sum(a.get("llm_calls", 0) for a in agents)
+    per = (lambda k: sum(a.get(k, 0) for a in agents) / calls) if calls else (lambda k: None)
+    return {"tokens_in_per_step": per("tokens_in"), "tokens_out_per_step": per("tokens_out"),
+            "seconds_per_step": per("seconds"), "parse_failures": sum(a.get("parse_failures", 0) for a in agents)
+            if calls else None}
+
+
+@dataclass
+class Report:
+    runs: list[Run]
+    common: list[str]
+    rows: list[dict] = field(default_factory=list)
+    differing: list[str] = field(default_factory=list)
+    notes: list[str] = field(default_factory=list)
+
+
+def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) -> Report:
+    runs = [Run.load(d) for d in run_dirs]
+    labels = [r.label for r in runs]
+    if len(set(labels)) < len(labels):  # two folders of one name: label by position
+        for i, r in enumerate(runs):
+            r.label = f"{i + 1}:{r.label}"
+    order = list(runs[0].rows)
+    common_set = set(order).intersection(*(set(r.rows) for r in runs[1:]))
+    common = [i for i in order if i in common_set]
+    if not common:
+        raise MapGPTError("the runs share no episode: nothing to compare")
+    report = Report(runs, common)
+    sizes = {r.label: len(r.rows) for r in runs}
+    if any(n != len(common) for n in sizes.values()):
+        report.notes.append(f"compared on the {len(common)} episodes every run finished "
+                            f"(finished: {', '.join(f'{k} {v}' for k, v in sizes.items())})")
+    keys = sorted({k for r in runs for k in r.config} - QUIET_KEYS)
+    report.differing = [k for k in keys if len({json.dumps(r.config.get(k), sort_keys=True) for r in runs}) > 1]
+    rng = np.random.default_rng(seed)
+    base_values = None
+    for i, run in enumerate(runs):
+        scored = [run.rows[e]["scores"] for e in common]
+        row: dict = {"run": run.label, "path": str(run.path), "n": len(common)}
+        row.update({k: run.config.get(k) for k in report.differing})
+        metrics = aggregate(scored)
+        row.update({k: metrics[k] for k in ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate")})
+        row.update(agent_figures([run.rows[e] for e in common]))
+        values = {k: np.array([100.0 * float(s[k]) for s in scored]) for k in INTERVAL_KEYS}
+        for k in INTERVAL_KEYS:
+            row[f"{k}_ci_low"], row[f"{k}_ci_high"] = bootstrap_interval(values[k], rng, samples)
+        if i == 0:
+            base_values = values
+        else:
+            for k in INTERVAL_KEYS:
+                diff = values[k] - base_values[k]
+                row[f"{k}_diff"] = float(diff.mean())
+                row[f"{k}_diff_ci_low"], row[f"{k}_diff_ci_high"] = bootstrap_interval(diff, rng, samples)
+        report.rows.append(row)
+    if len(runs) > 1:
+        report.notes.append(f"differences are paired, per episode, against {runs[0].label}; "
+                            f"intervals: 95% bootstrap over episodes ({samples} resamples, seed {seed})")
+    else:
+        report.notes.append(f"intervals: 95% bootstrap over episodes ({samples} resamples, seed {seed})")
+    return report
+
+
+def _fmt(value, digits: int = 1) -> str:
+    if value is None:
+        return "-"
+    if isinstance(value, float):
+        return f"{value:.{digits}f}"
+    return str(value)
+
+
+def render_markdown(report: Report) -> str:
+    header = ["run", *report.differing, "n", *(HEADERS[k] for k in SHOWN)]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for row in report.rows:
+        cells = [row["run"], *(_fmt(row[k]) for k in report.differing), str(row["n"])]
+        for k in SHOWN:
+            if k in INTERVAL_KEYS:
+                cells.append(f"{row[k]:.1f} [{row[k + '_ci_low']:.1f}, {row[k + '_ci_high']:.1f}]")
+            else:
+                cells.append(_fmt(row[k], 2 if k in ("ne", "seconds_per_step") else 1))
+        lines.append("| " + " | ".join(cells) + " |")
+    if len(report.rows) > 1:
+        base = report.rows[0]["run"]
+        lines += ["", f"Paired differences against {base} (per episode; 95% interval; * when it excludes 0):", "",
+                  "| run | ΔSR | ΔOSR | ΔSPL |", "|---|---|---|---|"]
+        for row in report.rows[1:]:
+            cells = [row["run"]]
+            for k in INTERVAL_KEYS:
+                low, high = row[f"{k}_diff_ci_low"], row[f"{k}_diff_ci_high"]
+                star = "*" if low > 0 or high < 0 else ""
+                cells.append(f"{row[k + '_diff']:+.1f} [{low:+.1f}, {high:+.1f}]{star}")
+            lines.append("| " + " | ".join(cells) + " |")
+    lines += [""] + [f"- {n}" for n in report.notes]
+    return "\n".join(lines) + "\n"
+
+
+def render_csv(report: Report) -> str:
+    columns = list(dict.fromkeys(k for row in report.rows for k in row))
+    buf = io.StringIO()
+    writer = csv.DictWriter(buf, fieldnames=columns, lineterminator="\n")
+    writer.writeheader()
+    for row in report.rows:
+        writer.writerow({k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in row.items()})
+    return buf.getvalue()
+
+
+def render_json(report: Report) -> str:
+    return dump_json({"episodes": len(report.common), "differing_settings": report.differing,
+                      "notes": report.notes, "runs": report.rows}, indent=2) + "\n"
+
+
+RENDERERS = {"md": render_markdown, "csv": render_csv, "json": render_json}
