@@ -74,7 +74,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fail-fast", action="store_true",
                      help="stop at the first episode that fails (default: record it in failures.jsonl and go on)")
     g = run.add_argument_group("MapGPT agent")
-    g.add_argument("--backend", default="llama-cpp", choices=["llama-cpp", "transformers", "scripted", "rule"])
+    g.add_argument("--backend", default="llama-cpp", choices=["llama-cpp", "transformers", "openai", "scripted", "rule"])
     g.add_argument("--model", default=None, help="registry name or path (default: the registry's default for the backend)")
     g.add_argument("--script", type=Path, default=None, help="answers for --backend scripted (JSON list, or object of lists by episode id)")
     g.add_argument("--system", default="two-stage", choices=["two-stage", "one-stage"])
@@ -102,6 +102,16 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
     g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
     g.add_argument("--chat-format", default=None, help="override the registry's chat_format (e.g. llava-1-5 with --mmproj)")
+    g = run.add_argument_group("--backend openai (any OpenAI-compatible server)")
+    g.add_argument("--base-url", default=None, help="the server's API root, e.g. http://127.0.0.1:8080/v1")
+    g.add_argument("--api-key", default=None, help="bearer token (default: $OPENAI_API_KEY); never written to the run")
+    g.add_argument("--server-dialect", default="auto",
+                   choices=["auto", "llama-cpp", "llama-cpp-python", "vllm", "sglang", "openai"],
+                   help="how the server takes the answer constraint (auto: ask the server what it is)")
+    g.add_argument("--endpoint", default="chat", choices=["chat", "completion"])
+    g.add_argument("--request-timeout", type=bounded(float, 1.0), default=300.0, help="seconds per request")
+    g.add_argument("--retries", type=bounded(int, 0, 20), default=4,
+                   help="retries on connection errors, timeouts, 429 and 5xx (backoff 0.5 s doubling)")
 
     score = sub.add_parser("score", help="score a standard R2R-format submission file")
     add_data_args(score)

@@ -24,6 +24,16 @@ def build_backend(args):
         from .llm.simple import RuleBackend
 
         return RuleBackend()
+    if name == "openai":
+        import os
+
+        from .llm.openai_http import OpenAIBackend
+
+        if args.action_scores:
+            raise MapGPTError("--action-scores needs the logits, which --backend openai does not get")
+        return OpenAIBackend.connect(args.base_url, args.model, api_key=args.api_key or os.environ.get("OPENAI_API_KEY"),
+                                     dialect=args.server_dialect, endpoint=args.endpoint, n_ctx=args.n_ctx,
+                                     grammar_dir=args.grammars, timeout=args.request_timeout, retries=args.retries)
     from .llm.registry import ModelRegistry
 
     spec = ModelRegistry.load().resolve(args.model, backend=name)
@@ -104,7 +114,7 @@ def check_grammars(config, grammar_dir) -> None:
 
 # Run options that cannot change a result; every other option of `run` is part of
 # the run's identity, so a new flag joins it without anyone remembering to add it.
-NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast"})
+NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast", "api_key", "request_timeout", "retries"})
 
 
 def file_digest(path: Path) -> str:
@@ -122,8 +132,8 @@ def folder_digests(folder: Path) -> dict[str, str]:
 
 def _resolved_model(args) -> tuple[str | None, str | None]:
     """The model file (or folder) a run uses and a digest of its contents."""
-    if args.agent != "mapgpt" or args.backend in ("rule", "scripted"):
-        return None, None
+    if args.agent != "mapgpt" or args.backend in ("rule", "scripted", "openai"):
+        return None, None  # a server's model is named by --model and --base-url
     from .llm.registry import ModelRegistry
 
     path = ModelRegistry.load().resolve(args.model, backend=args.backend).locate()
