@@ -71,6 +71,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
     run.add_argument("--max-actions", type=POSITIVE, default=15)
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--parallel", type=bounded(int, 1, 64), default=1, metavar="N",
+                     help="episodes in flight at once (results do not depend on it)")
     run.add_argument("--fail-fast", action="store_true",
                      help="stop at the first episode that fails (default: record it in failures.jsonl and go on)")
     g = run.add_argument_group("MapGPT agent")
@@ -166,7 +168,7 @@ def print_metrics(metrics: dict, out=None) -> None:
 
 def cmd_run(args) -> int:
     from .data import DataDir, default_data_dir, shard_episodes
-    from .factory import build_agent, run_identity, select_episodes
+    from .factory import build_agents, run_identity, select_episodes
 
     data = DataDir(args.data_dir or default_data_dir())
     split = default_split(args.dataset, args.split)
@@ -181,11 +183,13 @@ def cmd_run(args) -> int:
     from .rundir import RunDir
 
     RunDir(output)  # a bad --output is refused before a model is loaded
-    agent, summarize = build_agent(args, data)
+    agent, summarize = build_agents(args, data)
     from .runner import run
 
-    print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); agent {agent.name}; output {output}", file=sys.stderr)
-    metrics = run(data, episodes, agent, output, config=run_identity(args, data, split, agent),
+    in_flight = f", {len(agent)} in flight" if len(agent) > 1 else ""
+    print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); agent {agent[0].name}{in_flight}; "
+          f"output {output}", file=sys.stderr)
+    metrics = run(data, episodes, agent, output, config=run_identity(args, data, split, agent[0]),
                   max_actions=args.max_actions, progress=not args.quiet, summarize=summarize, fail_fast=args.fail_fast)
     print(f"metrics ({output / 'metrics.json'}):")
     print_metrics(metrics)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import os
 import json
 from pathlib import Path
 
@@ -25,8 +26,6 @@ def build_backend(args):
 
         return RuleBackend()
     if name == "openai":
-        import os
-
         from .llm.openai_http import OpenAIBackend
 
         if args.action_scores:
@@ -42,7 +41,10 @@ def build_backend(args):
     if name == "llama-cpp":
         from .llm.llama_cpp import LlamaCppBackend
 
-        return LlamaCppBackend.from_spec(spec, n_ctx=args.n_ctx, threads=args.threads, seed=args.seed,
+        threads = args.threads
+        if threads is None and getattr(args, "parallel", 1) > 1:
+            threads = max(1, (os.cpu_count() or 1) // args.parallel)
+        return LlamaCppBackend.from_spec(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
                                          grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
                                          action_scores=args.action_scores, mmproj=args.mmproj)
     if name == "transformers":
@@ -51,6 +53,36 @@ def build_backend(args):
         return TransformersBackend.from_spec(spec, n_ctx=args.n_ctx, grammar_dir=args.grammars,
                                              action_scores=args.action_scores)
     raise MapGPTError(f"unknown backend {name!r}")
+
+
+def build_agents(args, data: DataDir):
+    """``args.parallel`` agents for that many episodes in flight, and the summarizer.
+
+    Each in-process llama.cpp agent gets its own model and context (threads split
+    between them unless ``--threads`` says otherwise); a server backend is shared
+    by its agents' requests; the transformers backend runs one episode at a time."""
+    n = getattr(args, "parallel", 1) or 1
+    if n > 1 and args.agent == "mapgpt":
+        if args.backend == "transformers":
+            raise MapGPTError("--parallel runs one transformers model per episode in flight, which this backend "
+                              "does not do yet: use --parallel 1, or serve the model (vLLM, SGLang) and use "
+                              "--backend openai")
+        if args.backend == "scripted" and args.script is not None:
+            import json
+
+            try:
+                ordered = isinstance(json.loads(Path(args.script).read_text()), list)
+            except (OSError, ValueError):
+                ordered = False
+            if ordered:
+                raise MapGPTError("--parallel with a scripted backend needs a script keyed by episode id "
+                                  "(a plain list is answered in arrival order)")
+    agents = []
+    summarize = None
+    for _ in range(n):
+        agent, summarize = build_agent(args, data)
+        agents.append(agent)
+    return agents, summarize
 
 
 def build_agent(args, data: DataDir):
@@ -114,7 +146,8 @@ def check_grammars(config, grammar_dir) -> None:
 
 # Run options that cannot change a result; every other option of `run` is part of
 # the run's identity, so a new flag joins it without anyone remembering to add it.
-NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast", "api_key", "request_timeout", "retries"})
+NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast", "api_key", "request_timeout", "retries",
+                          "parallel"})
 
 
 def file_digest(path: Path) -> str:

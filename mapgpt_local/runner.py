@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import concurrent.futures
 import math
+import queue
 import sys
 import time
 from dataclasses import dataclass
@@ -70,7 +72,7 @@ def write_outputs(rundir: RunDir, episodes: list[Episode], rows: dict[str, dict]
 def run(
     data: DataDir,
     episodes: list[Episode],
-    agent: Agent,
+    agent: Agent | list[Agent],
     output: Path,
     *,
     config: dict,
@@ -82,12 +84,19 @@ def run(
     """Run ``agent`` on every episode not yet in ``output/preds.jsonl``.
 
     The directory is locked for the run; each finished episode is appended at once
-    (so a killed run loses at most the episode in flight) and a rerun with the same
+    (so a killed run loses at most the episodes in flight) and a rerun with the same
     settings resumes. An episode that fails on its own (``EpisodeError``, or a model
     error while it runs) is recorded in ``failures.jsonl`` with its reason and the
     run goes on, unless ``fail_fast``; a resume tries it again. ``summarize`` turns
     the finished rows into extra metrics (the MapGPT agent's token counts).
+
+    A list of agents runs that many episodes in flight, one thread each (their
+    backends must be safe to use side by side: separate models, or one server).
+    An episode's result depends only on the episode, never on which agent ran it
+    or what ran beside it; ``preds.jsonl`` is in finishing order, the submission
+    and metrics in the episodes' order.
     """
+    agents = agent if isinstance(agent, list) else [agent]
     rundir = RunDir(output)
     check_reachable(data, episodes)
     with rundir.lock():
@@ -95,24 +104,20 @@ def run(
         rows = rundir.finished()
         failures: dict[str, dict] = {}
         todo = [ep for ep in episodes if ep.id not in rows]
-        env = NavEnv(data.graphs, max_actions=max_actions)
         started = time.perf_counter()
-        with tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=agent.name, unit="ep",
+        with tqdm(total=len(episodes), initial=len(episodes) - len(todo), desc=agents[0].name, unit="ep",
                   disable=not progress) as bar:
-            for ep in todo:
-                try:
-                    row = run_episode(env, agent, ep).to_json()
-                except (EpisodeError, ModelError) as exc:
+            for ep, row, exc in _outcomes(data, agents, todo, max_actions):
+                if exc is not None:
                     if fail_fast:
-                        raise
+                        raise exc
                     reason = str(exc) if ep.id in str(exc) else f"episode {ep.id}: {exc}"
                     tqdm.write(f"warning: {reason} (recorded in {FAILURES}; the run goes on)", file=sys.stderr)
                     failures[ep.id] = {"instr_id": ep.id, "scan": ep.scan, "reason": reason}
-                    bar.update(1)
-                    continue
-                rundir.write_episode_log(row)
-                rundir.append(PREDS, row)
-                rows[ep.id] = row
+                else:
+                    rundir.write_episode_log(row)
+                    rundir.append(PREDS, row)
+                    rows[ep.id] = row
                 bar.update(1)
         if failures:
             atomic_write_text(rundir.file(FAILURES), "".join(dump_json(f) + "\n" for f in failures.values()))
@@ -122,6 +127,42 @@ def run(
         extra["failed"] = len(failures)
         extra["wall_seconds"] = round(time.perf_counter() - started, 3)
         return write_outputs(rundir, episodes, rows, extra)
+
+
+def _attempt(env: NavEnv, agent: Agent, ep: Episode):
+    try:
+        return ep, run_episode(env, agent, ep).to_json(), None
+    except (EpisodeError, ModelError) as exc:
+        return ep, None, exc
+
+
+def _outcomes(data: DataDir, agents: list[Agent], todo: list[Episode], max_actions: int):
+    """``(episode, row, None)`` or ``(episode, None, episode error)`` per episode, as they
+    finish; any other error stops the run (episodes in flight are finished first)."""
+    if len(agents) == 1:
+        env = NavEnv(data.graphs, max_actions=max_actions)
+        for ep in todo:
+            yield _attempt(env, agents[0], ep)
+        return
+    free: queue.Queue = queue.Queue()
+    for a in agents:
+        free.put((a, NavEnv(data.graphs, max_actions=max_actions)))
+
+    def work(ep: Episode):
+        worker = free.get()
+        try:
+            return _attempt(worker[1], worker[0], ep)
+        finally:
+            free.put(worker)
+
+    with concurrent.futures.ThreadPoolExecutor(max_workers=len(agents), thread_name_prefix="episode") as pool:
+        futures = [pool.submit(work, ep) for ep in todo]
+        try:
+            for future in concurrent.futures.as_completed(futures):
+                yield future.result()
+        finally:
+            for f in futures:
+                f.cancel()  # the ones not started; those in flight finish before the pool closes
 
 
 def score_submission(data: DataDir, episodes: list[Episode], submission_path: Path) -> tuple[dict, list[dict]]:
