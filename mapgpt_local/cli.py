@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -229,14 +228,9 @@ def cmd_merge(args) -> int:
 def run_episodes(run_dir: Path, data_dir: Path | None):
     """The data directory and the episodes (by id) of a finished run, from its config.json."""
     from .data import DataDir, load_episodes
-    from .rundir import CONFIG
+    from .rundir import read_config
 
-    try:
-        config = json.loads((Path(run_dir) / CONFIG).read_text())
-    except FileNotFoundError:
-        raise MapGPTError(f"{run_dir}: no {CONFIG}; not a run directory") from None
-    except json.JSONDecodeError as exc:
-        raise MapGPTError(f"{Path(run_dir) / CONFIG}: malformed JSON ({exc})") from None
+    config = read_config(run_dir)
     data = DataDir(data_dir or config.get("data_dir") or ".")
     episodes = load_episodes(data, config.get("dataset", "demo"), config.get("split") or "demo")
     return data, {ep.id: ep for ep in episodes}

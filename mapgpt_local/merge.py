@@ -16,22 +16,9 @@ from .data import DataDir
 from .errors import MapGPTError
 from .metrics import aggregate
 from .rundir import (CONFIG, FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json,
-                     atomic_write_text, dump_json, episode_log_path, read_jsonl_rows)
+                     atomic_write_text, dump_json, episode_log_path, read_config, read_jsonl_rows)
 
 SHARD_KEY = "shard"
-
-
-def _config(run_dir: Path) -> dict:
-    path = run_dir / CONFIG
-    try:
-        config = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise MapGPTError(f"{run_dir}: no {CONFIG}; not a run directory") from None
-    except json.JSONDecodeError as exc:
-        raise MapGPTError(f"{path}: malformed JSON ({exc})") from None
-    if not isinstance(config, dict):
-        raise MapGPTError(f"{path}: not a JSON object")
-    return config
 
 
 def merge_runs(run_dirs: list[Path], output: Path) -> dict:
@@ -43,7 +30,7 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
 
     if not run_dirs:
         raise MapGPTError("merge needs at least one run directory")
-    configs = [_config(Path(d)) for d in run_dirs]
+    configs = [read_config(Path(d)) for d in run_dirs]
     base = {k: v for k, v in configs[0].items() if k != SHARD_KEY}
     for d, config in zip(run_dirs[1:], configs[1:]):
         other = {k: v for k, v in config.items() if k != SHARD_KEY}

@@ -24,7 +24,7 @@ import numpy as np
 
 from .errors import MapGPTError
 from .metrics import aggregate
-from .rundir import CONFIG, PREDS, dump_json, read_jsonl_rows
+from .rundir import PREDS, dump_json, read_config, read_jsonl_rows
 
 INTERVAL_KEYS = ("sr", "osr", "spl")
 SHOWN = ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate", "tokens_in_per_step",
@@ -49,12 +49,7 @@ class Run:
         path = Path(path)
         if not path.is_dir():
             raise MapGPTError(f"{path} is not a run directory")
-        try:
-            config = json.loads((path / CONFIG).read_text())
-        except FileNotFoundError:
-            config = {}
-        except json.JSONDecodeError as exc:
-            raise MapGPTError(f"{path / CONFIG}: malformed JSON ({exc})") from None
+        config = read_config(path, required=False)
         rows, _ = read_jsonl_rows(path / PREDS)
         if not rows:
             raise MapGPTError(f"{path}: no finished episodes ({PREDS} missing or empty)")

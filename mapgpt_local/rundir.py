@@ -73,6 +73,23 @@ def atomic_write_json(path: Path, obj, **kw) -> None:
     atomic_write_text(path, dump_json(obj, **kw) + "\n")
 
 
+def read_config(run_dir: Path, *, required: bool = True) -> dict:
+    """A run directory's ``config.json`` (its identity); ``{}`` when absent and not
+    ``required``; an error naming the file when unreadable."""
+    path = Path(run_dir) / CONFIG
+    try:
+        config = json.loads(path.read_text())
+    except FileNotFoundError:
+        if required:
+            raise RunDirError(f"{run_dir}: no {CONFIG}; not a run directory") from None
+        return {}
+    except (OSError, json.JSONDecodeError) as exc:
+        raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run") from None
+    if not isinstance(config, dict):
+        raise RunDirError(f"{path} is not a JSON object")
+    return config
+
+
 def episode_log_path(output: Path, instr_id: str) -> Path:
     return Path(output) / EPISODES / f"{instr_id.replace('/', '_')}.json"
 
@@ -152,12 +169,9 @@ class RunDir:
             atomic_write_json(path, config, indent=2, sort_keys=True)
             return
         try:
-            old = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run, so this directory cannot be "
-                              "resumed: use a new --output") from None
-        if not isinstance(old, dict):
-            raise RunDirError(f"{path} is not a JSON object; use a new --output")
+            old = read_config(self.path)
+        except RunDirError as exc:
+            raise RunDirError(f"{exc}, so this directory cannot be resumed: use a new --output") from None
         keys = sorted(set(old) | set(config))
         diff = [k for k in keys if old.get(k) != config.get(k)]
         if diff:

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mapgpt_local.cli import main
-from mapgpt_local.report import bootstrap_interval, build_report, render_csv, render_markdown
+from mapgpt_local.report import bootstrap_interval, build_report, render_markdown
 
 
 def run_cli(*args):
