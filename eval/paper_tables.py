@@ -1,0 +1,113 @@
+"""The paper's Table 4 ablation grid with a local model, beside the paper's figures.
+
+    python eval/paper_tables.py [--data-dir DIR] [--tasks r2r,reverie] [--limit N]
+                                [--output eval/results/paper_tables.md] [--runs-dir DIR] [-- RUN FLAGS]
+
+Samples (seeded, fixed): R2R the paper's 72-scene design with one instruction per
+scene (``--split train,val_unseen --per-scene 1``: train's 61 scans plus
+val-unseen's 11), REVERIE val-unseen 72 (``--sample 72``). On each: no map and no
+planning / topological map / map and adaptive planning / coordinates / global
+actions with the default model (or what the flags after ``--`` say), and the random,
+rule and oracle baselines. Writes the runs side by side with 95% bootstrap
+intervals and paired differences (``mapgpt-local report``), the paper's figures
+from ``../shared/METHOD.md`` beside them, and the command, model, sample, machine
+and date. Runs are kept in ``--runs-dir`` and resumed when the script is rerun.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mapgpt_local.report import build_report, render_markdown  # noqa: E402
+
+SAMPLES = {
+    "r2r": ["--dataset", "r2r", "--split", "train,val_unseen", "--per-scene", "1", "--seed", "0"],
+    "reverie": ["--dataset", "reverie", "--split", "val_unseen", "--sample", "72", "--seed", "0"],
+}
+GRID = [
+    ("no map, no planning", ["--no-map", "--no-planning"]),
+    ("topological map", ["--no-planning"]),
+    ("map + adaptive planning", []),
+    ("coordinates", ["--map-format", "coordinates"]),
+    ("global actions", ["--global-actions"]),
+]
+BASELINES = [("random", ["--agent", "random"]), ("rule", ["--backend", "rule"]), ("oracle", ["--agent", "oracle"])]
+# the paper's figures (GPT-4 / GPT-4V, ../shared/METHOD.md)
+PAPER = {
+    "r2r": {
+        "no map, no planning": "SR 32.9 (GPT-4, 72 scenes)",
+        "topological map": "SR 37.5 (GPT-4, 72 scenes)",
+        "map + adaptive planning": "NE 5.80, OSR 61.6, SR 41.2, SPL 25.4 (GPT-4, 72 scenes); GPT-4V: 5.62 / 57.9 / 47.7 / 38.1",
+        "coordinates": "worse than no map (GPT-4; no figure given)",
+        "global actions": "not reported",
+    },
+    "reverie": {
+        "map + adaptive planning": "OSR 42.6, SR 28.4, SPL 14.5 (GPT-4, 500 sampled); GPT-4V: 36.8 / 31.6 / 20.3",
+    },
+}
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
+    parser.add_argument("--tasks", default="r2r,reverie")
+    parser.add_argument("--limit", type=int, default=None, help="first N episodes of each sample (a quick check)")
+    parser.add_argument("--parallel", type=int, default=1)
+    parser.add_argument("--output", type=Path, default=ROOT / "eval" / "results" / "paper_tables.md")
+    parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "paper_tables")
+    parser.add_argument("extra", nargs="*", help="run flags after --, e.g. -- --model M.gguf")
+    args = parser.parse_args()
+    started = time.time()
+    sections = []
+    for task in args.tasks.split(","):
+        dirs, labels = [], {}
+        for label, flags in GRID + BASELINES:
+            run_dir = args.runs_dir / task / label.replace(", ", "-").replace(" + ", "+").replace(" ", "-")
+            command = [sys.executable, "-m", "mapgpt_local", "run", "--data-dir", str(args.data_dir), *SAMPLES[task],
+                       "--quiet", "--parallel", str(args.parallel), *flags, *args.extra,
+                       *(["--limit", str(args.limit)] if args.limit else []), "--output", str(run_dir)]
+            print(f"{task}: {label}", flush=True)
+            done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+            if done.returncode != 0:
+                print(done.stderr[-3000:], file=sys.stderr)
+                return done.returncode
+            dirs.append(run_dir)
+            labels[run_dir.name] = label
+        report = build_report(dirs, samples=2000, seed=0)
+        for row in report.rows:
+            row["run"] = labels.get(Path(row["path"]).name, row["run"])
+        config = json.loads((dirs[2] / "config.json").read_text())
+        paper = PAPER.get(task, {})
+        sections += [f"## {task.upper()}: {' '.join(SAMPLES[task][1:])}" + (f", first {args.limit}" if args.limit else ""),
+                     "", render_markdown(report), "Paper (`../shared/METHOD.md`):", ""]
+        sections += [f"- {label}: {paper[label]}" for label, _ in GRID if label in paper] or ["- no figures given"]
+        sections += ["", f"Model of the MapGPT rows: {config.get('model_path') or config.get('model') or 'default'} "
+                     f"(backend {config.get('backend')}).", ""]
+    head = [
+        "# The paper's Table 4 grid with a local model",
+        "",
+        f"- command: `python eval/paper_tables.py {shlex.join(sys.argv[1:])}`",
+        f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
+        f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; {time.time() - started:.0f} s in all",
+        "- the baselines: random (seeded walk), rule (word overlap, no LLM), oracle (the annotated path)",
+        "",
+    ]
+    args.output.parent.mkdir(parents=True, exist_ok=True)
+    args.output.write_text("\n".join(head + sections))
+    print(f"wrote {args.output}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
