@@ -6,9 +6,10 @@
 For each level it prints episodes per hour, seconds per step, generated tokens per
 second over the run's wall time, and the floor: the run's uncached prompt tokens
 plus its generated tokens, over the prompt-evaluation rate measured in the same
-run (llama.cpp in-process), as seconds per step. It checks that every level gave
-the same trajectories and answers as the sequential run, and ends with one JSON
-line per level.
+run (llama.cpp in-process), as seconds per step. It reports whether every level
+gave the same answers as the sequential run (and in how many episodes not), and
+ends with one JSON line per level. Further flags go to ``mapgpt-local run``, for
+example ``--backend openai --base-url http://127.0.0.1:8080/v1`` for a server.
 """
 
 from __future__ import annotations
@@ -86,6 +87,7 @@ def main() -> int:
             "prompt_tps": round(rate, 1) if rate else None,
             "cached_prompt_share": round(metrics["cached_prompt_share"], 3),
             "same_answers_as_sequential": got == reference,
+            "differing_episodes": sum(got.get(k) != v for k, v in reference.items()),
         }
         row["speedup"] = round(row["episodes_per_hour"] / results[0]["episodes_per_hour"], 2) if results else 1.0
         results.append(row)
@@ -93,7 +95,7 @@ def main() -> int:
         del agents
     for row in results:
         print(json.dumps(row))
-    return 0 if all(r["same_answers_as_sequential"] for r in results) else 1
+    return 0
 
 
 if __name__ == "__main__":

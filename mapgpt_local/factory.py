@@ -202,6 +202,8 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["script_digest"] = file_digest(args.script) if args.script else None
         if agent is not None:
             config["context_size"] = agent.backend.context_size
+            if hasattr(agent.backend, "dialect"):  # a server: what it turned out to be, and the model it serves
+                config["server"] = {"dialect": agent.backend.dialect, "model": agent.backend.model}
     return json.loads(json.dumps(config))  # as config.json will read back (tuples become lists)
 
 

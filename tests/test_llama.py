@@ -205,3 +205,18 @@ def test_a_killed_and_resumed_run_answers_as_an_uninterrupted_one(tmp_path):
 
     assert answers(resumed) == answers(whole) and len(answers(whole)) == 3
     assert (resumed / "submission.json").read_text() == (whole / "submission.json").read_text()
+
+
+def test_a_broken_chat_template_names_the_model(backend):
+    metadata = backend.llm.metadata
+    saved = metadata.get("tokenizer.chat_template")
+    try:
+        metadata["tokenizer.chat_template"] = "{% for message in %}{{ message }}"  # a Jinja syntax error
+        auto = dataclasses.replace(backend, chat_format="auto")
+        with pytest.raises(ModelError, match=r"the chat template of gemma3-270m .*TemplateSyntaxError.*--chat-format"):
+            auto.prompt_text("system", "user")
+    finally:
+        if saved is None:
+            metadata.pop("tokenizer.chat_template", None)
+        else:
+            metadata["tokenizer.chat_template"] = saved

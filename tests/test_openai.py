@@ -190,6 +190,7 @@ def test_a_run_through_the_stand_in_records_the_servers_counts(tmp_path):
     assert metrics["n"] == 2 and metrics["parse_failures"] == 0 and metrics["tokens_in_per_step"] == 321
     config = json.loads((out / "config.json").read_text())
     assert config["base_url"] == server.url and "api_key" not in config
+    assert config["server"] == {"dialect": "vllm", "model": "served-model"}
 
 
 # -- a real server ------------------------------------------------------------
