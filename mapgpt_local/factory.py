@@ -59,30 +59,18 @@ def build_agents(args, data: DataDir):
     """``args.parallel`` agents for that many episodes in flight, and the summarizer.
 
     Each in-process llama.cpp agent gets its own model and context (threads split
-    between them unless ``--threads`` says otherwise); a server backend is shared
-    by its agents' requests; the transformers backend runs one episode at a time."""
+    between them unless ``--threads`` says otherwise); server agents each hold a
+    client of the one server; the transformers backend runs one episode at a time."""
     n = getattr(args, "parallel", 1) or 1
-    if n > 1 and args.agent == "mapgpt":
-        if args.backend == "transformers":
-            raise MapGPTError("--parallel runs one transformers model per episode in flight, which this backend "
-                              "does not do yet: use --parallel 1, or serve the model (vLLM, SGLang) and use "
-                              "--backend openai")
-        if args.backend == "scripted" and args.script is not None:
-            import json
-
-            try:
-                ordered = isinstance(json.loads(Path(args.script).read_text()), list)
-            except (OSError, ValueError):
-                ordered = False
-            if ordered:
-                raise MapGPTError("--parallel with a scripted backend needs a script keyed by episode id "
-                                  "(a plain list is answered in arrival order)")
-    agents = []
-    summarize = None
-    for _ in range(n):
-        agent, summarize = build_agent(args, data)
-        agents.append(agent)
-    return agents, summarize
+    if n > 1 and args.agent == "mapgpt" and args.backend == "transformers":
+        raise MapGPTError("--parallel runs one transformers model per episode in flight, which this backend "
+                          "does not do yet: use --parallel 1, or serve the model (vLLM, SGLang) and use "
+                          "--backend openai")
+    agent, summarize = build_agent(args, data)
+    if n > 1 and isinstance(getattr(getattr(agent, "backend", None), "script", None), list):
+        raise MapGPTError("--parallel with a scripted backend needs a script keyed by episode id "
+                          "(a plain list is answered in arrival order)")
+    return [agent] + [build_agent(args, data)[0] for _ in range(n - 1)], summarize
 
 
 def build_agent(args, data: DataDir):
@@ -189,8 +177,7 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
                             for d in ("R2R", "REVERIE") for s in split.split(",")
                             if (data.root / d / f"{d}_{s}.json").is_file()}
     if args.dataset in ("reverie", "demo") or args.agent == "mapgpt":
-        bboxes = data.root / "REVERIE" / "BBoxes.json"
-        config["bboxes"] = file_digest(bboxes) if bboxes.is_file() else None
+        config["bboxes"] = file_digest(data.bboxes_file) if data.bboxes_file.is_file() else None
     if args.agent == "mapgpt":
         config["prompt_files"] = folder_digests(args.prompts or resource_dir("prompts"))
         config["completion_layout"] = file_digest(resource_dir("prompts") / "completion_layout.txt")

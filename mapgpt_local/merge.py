@@ -14,9 +14,8 @@ from pathlib import Path
 
 from .data import DataDir
 from .errors import MapGPTError
-from .metrics import aggregate
-from .rundir import (CONFIG, FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json,
-                     atomic_write_text, dump_json, episode_log_path, read_config, read_jsonl_rows)
+from .rundir import (CONFIG, FAILURES, METRICS, PREDS, RunDir, atomic_write_json, atomic_write_text, dump_json,
+                     episode_log_path, read_config, read_jsonl_rows)
 
 SHARD_KEY = "shard"
 
@@ -27,6 +26,7 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
     and an episode finished in two of them."""
     from .factory import select_episodes
     from .mapgpt.agent import summarize_runs
+    from .runner import write_outputs
 
     if not run_dirs:
         raise MapGPTError("merge needs at least one run directory")
@@ -77,23 +77,15 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
                 target.parent.mkdir(parents=True, exist_ok=True)
                 shutil.copyfile(log, target)
         remaining = {k: v for k, v in failures.items() if k not in rows}
-        if remaining:
-            atomic_write_text(out.file(FAILURES), "".join(dump_json(f) + "\n" for f in remaining.values()))
-        atomic_write_json(out.file(SUBMISSION), [{"instr_id": r["instr_id"], "trajectory": r["trajectory"]}
-                                                 for r in ordered])
-        metrics = aggregate([r["scores"] for r in ordered])
-        if base.get("agent") == "mapgpt":
-            metrics.update(summarize_runs(ordered))
-        metrics["failed"] = len(remaining)
-        metrics["wall_seconds"] = round(sum(_wall(Path(d)) for d in run_dirs), 3)
-        metrics["missing"] = len(episodes) - len(ordered)
+        out.write_failures(remaining)
+        extra = summarize_runs(ordered) if base.get("agent") == "mapgpt" else {}
+        extra.update(failed=len(remaining), wall_seconds=round(sum(_wall(Path(d)) for d in run_dirs), 3),
+                     missing=len(episodes) - len(ordered))
         if shards != {None}:
             k = next(iter(counts))
             present = sorted(s[0] for s in shards if s)
-            metrics["shards"] = {"of": k, "present": present,
-                                 "missing": [i for i in range(1, k + 1) if i not in present]}
-        atomic_write_json(out.file(METRICS), metrics, indent=2)
-    return metrics
+            extra["shards"] = {"of": k, "present": present, "missing": [i for i in range(1, k + 1) if i not in present]}
+        return write_outputs(out, episodes, rows, extra)
 
 
 def _wall(run_dir: Path) -> float:

@@ -72,12 +72,15 @@ def place_ids(log: dict | None) -> dict[str, int]:
     return ids
 
 
-def draw_episode(axes, graph: NavGraph, episode: Episode, path: list[str], scores: dict, places: dict[str, int],
-                 *, split_floors: bool = True) -> None:
-    """Draw one episode on ``axes`` (one per floor touched; see ``panels_needed``)."""
+def touched_floors(graph: NavGraph, episode: Episode, path: list[str]) -> list[set[str]]:
+    """The floors the ground-truth path or the agent's path visit, lowest first."""
     touched = set(path) | set(episode.path)
-    groups = [g for g in floors(graph) if g & touched] if split_floors else [set().union(*floors(graph))]
-    groups = [g for g in groups if g & touched] or groups
+    return [g for g in floors(graph) if g & touched]
+
+
+def draw_episode(axes, groups: list[set[str]], graph: NavGraph, episode: Episode, path: list[str],
+                 places: dict[str, int]) -> None:
+    """Draw one episode, the viewpoints of ``groups[i]`` on ``axes[i]``."""
     for ax, floor in zip(axes, groups):
         xy = {vp: graph.positions[vp][:2] for vp in floor}
         for a, b in graph.graph.edges():
@@ -107,11 +110,6 @@ def draw_episode(axes, graph: NavGraph, episode: Episode, path: list[str], score
         ax.tick_params(labelsize=6)
     if axes:
         axes[0].legend(fontsize=6, loc="best")
-
-
-def panels_needed(graph: NavGraph, episode: Episode, path: list[str]) -> int:
-    touched = set(path) | set(episode.path)
-    return max(1, sum(1 for g in floors(graph) if g & touched))
 
 
 def _title(episode: Episode, scores: dict) -> str:
@@ -148,9 +146,9 @@ def plot_run(run_dir: Path, data, episodes: dict[str, Episode], instr_ids: list[
         log = json.loads(log_path.read_text()) if log_path.is_file() else None
         items.append((episode, graph, path, row["scores"], place_ids(log)))
     for episode, graph, path, scores, places in items:
-        n = panels_needed(graph, episode, path)
-        fig, axes = plt.subplots(1, n, figsize=(5.5 * n, 5.5), squeeze=False)
-        draw_episode(list(axes[0]), graph, episode, path, scores, places)
+        groups = touched_floors(graph, episode, path)
+        fig, axes = plt.subplots(1, len(groups), figsize=(5.5 * len(groups), 5.5), squeeze=False)
+        draw_episode(list(axes[0]), groups, graph, episode, path, places)
         fig.suptitle(_title(episode, scores), fontsize=9)
         target = output / f"{episode.id.replace('/', '_')}.png"
         fig.savefig(target, dpi=110, bbox_inches="tight")
@@ -161,7 +159,7 @@ def plot_run(run_dir: Path, data, episodes: dict[str, Episode], instr_ids: list[
         rows_n = (len(items) + cols - 1) // cols
         fig, axes = plt.subplots(rows_n, cols, figsize=(4 * cols, 4 * rows_n), squeeze=False)
         for ax, (episode, graph, path, scores, places) in zip(axes.flat, items):
-            draw_episode([ax], graph, episode, path, scores, places, split_floors=False)
+            draw_episode([ax], [set(graph.positions)], graph, episode, path, places)  # floors overlaid
             ax.set_title(f"{episode.id}  SR {scores['sr']:.0f}  NE {scores['ne']:.1f}", fontsize=8)
         for ax in list(axes.flat)[len(items):]:
             ax.axis("off")

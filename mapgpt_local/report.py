@@ -66,13 +66,15 @@ def bootstrap_interval(values: np.ndarray, rng: np.random.Generator, samples: in
     return float(low), float(high)
 
 
+AGENT_KEYS = ("tokens_in_per_step", "tokens_out_per_step", "seconds_per_step", "parse_failures")
+
+
 def agent_figures(rows: list[dict]) -> dict:
-    agents = [r.get("agent") or {} for r in rows]
-    calls = sum(a.get("llm_calls", 0) for a in agents)
-    per = (lambda k: sum(a.get(k, 0) for a in agents) / calls) if calls else (lambda k: None)
-    return {"tokens_in_per_step": per("tokens_in"), "tokens_out_per_step": per("tokens_out"),
-            "seconds_per_step": per("seconds"), "parse_failures": sum(a.get("parse_failures", 0) for a in agents)
-            if calls else None}
+    """The MapGPT figures of ``summarize_runs``; None for runs without model calls."""
+    from .mapgpt.agent import summarize_runs
+
+    figures = summarize_runs(rows)
+    return {k: figures[k] if figures["llm_calls"] else None for k in AGENT_KEYS}
 
 
 @dataclass

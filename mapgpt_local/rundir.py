@@ -197,6 +197,13 @@ class RunDir:
             raise RunDirError(f"could not append to {self.file(name)} ({exc.strerror or exc}); the episodes "
                               "before this one are intact, and a resume drops the cut-short line") from None
 
+    def write_failures(self, failures: dict[str, dict]) -> None:
+        """``failures.jsonl`` holds exactly these (removed when there are none)."""
+        if failures:
+            atomic_write_text(self.file(FAILURES), "".join(dump_json(f) + "\n" for f in failures.values()))
+        elif self.file(FAILURES).exists():
+            self.file(FAILURES).unlink()
+
     def write_episode_log(self, row: dict) -> None:
         """Move an agent's bulky per-step record (prompts, raw outputs) out of the preds row."""
         agent = row.get("agent") or {}

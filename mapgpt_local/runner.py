@@ -17,8 +17,7 @@ from .data.datasets import DataDir, read_json
 from .data.episodes import Episode
 from .errors import DataError, EpisodeError, ModelError
 from .metrics import aggregate, score_episode
-from .rundir import (FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json, atomic_write_text,
-                     dump_json)
+from .rundir import FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json
 from .sim.env import NavEnv
 
 @dataclass
@@ -119,10 +118,7 @@ def run(
                     rundir.append(PREDS, row)
                     rows[ep.id] = row
                 bar.update(1)
-        if failures:
-            atomic_write_text(rundir.file(FAILURES), "".join(dump_json(f) + "\n" for f in failures.values()))
-        elif rundir.file(FAILURES).exists():
-            rundir.file(FAILURES).unlink()
+        rundir.write_failures(failures)
         extra = summarize([rows[ep.id] for ep in episodes if ep.id in rows]) if summarize else {}
         extra["failed"] = len(failures)
         extra["wall_seconds"] = round(time.perf_counter() - started, 3)

@@ -15,7 +15,7 @@ import json
 from pathlib import Path
 
 from .errors import MapGPTError
-from .plots import floors, place_ids
+from .plots import place_ids, touched_floors
 from .rundir import PREDS, episode_log_path, read_jsonl_rows
 
 ASSETS = Path(__file__).resolve().parent / "viewer"
@@ -24,8 +24,7 @@ PANEL = 320  # pixels per floor panel
 
 def episode_svg(graph, episode, path: list[str], places: dict[str, int]) -> str:
     """The episode's map as SVG: one panel per floor its paths touch."""
-    touched = set(path) | set(episode.path)
-    groups = [g for g in floors(graph) if g & touched] or floors(graph)[:1]
+    groups = touched_floors(graph, episode, path)
     parts = []
     for k, floor in enumerate(groups):
         xs = [graph.positions[v][0] for v in floor]

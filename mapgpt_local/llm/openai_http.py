@@ -11,6 +11,7 @@ model and a refused constraint are one clear ``ModelError`` each.
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import time
 import urllib.error
@@ -69,6 +70,10 @@ class HttpClient:
     retries: int = 4
     backoff: float = 0.5
 
+    def at_root(self, retries: int) -> "HttpClient":
+        """The same server without the ``/v1`` API prefix (``/props``, ``/tokenize``)."""
+        return dataclasses.replace(self, base_url=self.base_url.rstrip("/").removesuffix("/v1"), retries=retries)
+
     def request(self, method: str, path: str, body: dict | None = None, *, retry: bool = True) -> dict:
         url = self.base_url.rstrip("/") + path
         data = json.dumps(body).encode() if body is not None else None
@@ -117,18 +122,17 @@ def _server_message(exc: urllib.error.HTTPError) -> str:
 
 def probe_dialect(client: HttpClient) -> tuple[str, dict]:
     """What the server says it is: ``(dialect, facts)`` (facts: context size when told)."""
-    root = HttpClient(client.base_url.rstrip("/").removesuffix("/v1"), client.api_key, client.timeout, 0)
     try:
-        props = root.request("GET", "/props", retry=False)
-        if isinstance(props, dict) and "default_generation_settings" in props:
-            n_ctx = props["default_generation_settings"].get("n_ctx") or props.get("n_ctx")
-            return "llama-cpp", {"context_size": n_ctx}
+        props = client.at_root(0).request("GET", "/props", retry=False)
     except ModelError:
-        pass
+        props = None
     models = client.request("GET", "/models")
+    facts = _model_facts(models)
+    if isinstance(props, dict) and "default_generation_settings" in props:
+        n_ctx = props["default_generation_settings"].get("n_ctx") or props.get("n_ctx")
+        return "llama-cpp", {**facts, "context_size": n_ctx}
     entries = models.get("data") or []
     owner = str(entries[0].get("owned_by", "")).lower() if entries else ""
-    facts = _model_facts(models)
     if owner == "vllm":
         return "vllm", facts
     if owner == "sglang":
@@ -169,8 +173,6 @@ class OpenAIBackend:
             found, facts = probe_dialect(client)
         else:
             found, facts = dialect, _model_facts(client.request("GET", "/models"))
-        if found == "llama-cpp" and not facts.get("models"):  # /props told the context; /models names the model
-            facts["models"] = _model_facts(client.request("GET", "/models"))["models"]
         names = facts.get("models") or []
         if model is None:
             if not names:
@@ -188,17 +190,14 @@ class OpenAIBackend:
         if text in self._counts:
             return self._counts[text]
         count = None
-        root = self.client.base_url.rstrip("/").removesuffix("/v1")
+        root = self.client.at_root(1)
         try:
             if self.dialect == "llama-cpp-python":
-                count = len(HttpClient(root, self.client.api_key, self.client.timeout, 1)
-                            .request("POST", "/extras/tokenize", {"input": text, "model": self.model})["tokens"])
+                count = len(root.request("POST", "/extras/tokenize", {"input": text, "model": self.model})["tokens"])
             elif self.dialect == "llama-cpp":
-                count = len(HttpClient(root, self.client.api_key, self.client.timeout, 1)
-                            .request("POST", "/tokenize", {"content": text})["tokens"])
+                count = len(root.request("POST", "/tokenize", {"content": text})["tokens"])
             elif self.dialect == "vllm":
-                count = HttpClient(root, self.client.api_key, self.client.timeout, 1).request(
-                    "POST", "/tokenize", {"model": self.model, "prompt": text})["count"]
+                count = root.request("POST", "/tokenize", {"model": self.model, "prompt": text})["count"]
         except (ModelError, KeyError, TypeError):
             count = None
         if count is None:

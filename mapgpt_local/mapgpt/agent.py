@@ -295,7 +295,7 @@ class MapGPTAgent:
             raw=c.text,
             parsed={"thought": parsed.thought, "distance": parsed.distance, "planning": parsed.planning,
                     "action": parsed.action},
-            parse_error=parsed.error if completion is not None else None,
+            parse_error=parsed.error,
             action={"label": chosen.label, "kind": chosen.kind, "text": chosen.text, "viewpoint": chosen.viewpoint},
             tokens_in=c.tokens_in,
             tokens_out=c.tokens_out,
