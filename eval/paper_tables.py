@@ -58,6 +58,11 @@ PAPER = {
 }
 
 
+def commit() -> str:
+    done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
+    return done.stdout.strip() or "unknown (not a git checkout)"
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
@@ -99,6 +104,7 @@ def main() -> int:
         "",
         f"- command: `python eval/paper_tables.py {shlex.join(sys.argv[1:])}`",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
+        f"- code: commit {commit()} of mapgpt-local",
         f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; {time.time() - started:.0f} s in all",
         "- the baselines: random (seeded walk), rule (word overlap, no LLM), oracle (the annotated path)",
         "",
