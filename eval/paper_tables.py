@@ -58,6 +58,10 @@ PAPER = {
 }
 
 
+def run_name(label: str) -> str:
+    return label.replace(", ", "-").replace(" + ", "+").replace(" ", "-")
+
+
 def commit() -> str:
     done = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True)
     return done.stdout.strip() or "unknown (not a git checkout)"
@@ -69,16 +73,24 @@ def main() -> int:
     parser.add_argument("--tasks", default="r2r,reverie")
     parser.add_argument("--limit", type=int, default=None, help="first N episodes of each sample (a quick check)")
     parser.add_argument("--parallel", type=int, default=1)
+    parser.add_argument("--only", default=None,
+                        help="comma-joined run names to run and tabulate (default: all), e.g. "
+                             + ",".join(run_name(label) for label, _ in GRID + BASELINES))
     parser.add_argument("--output", type=Path, default=ROOT / "eval" / "results" / "paper_tables.md")
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "paper_tables")
     parser.add_argument("extra", nargs="*", help="run flags after --, e.g. -- --model M.gguf")
     args = parser.parse_args()
+    only = set(args.only.split(",")) if args.only else None
+    unknown = (only or set()) - {run_name(label) for label, _ in GRID + BASELINES}
+    if unknown:
+        parser.error(f"--only: unknown run names {', '.join(sorted(unknown))}")
     started = time.time()
     sections = []
     for task in args.tasks.split(","):
         dirs, labels = [], {}
-        for label, flags in GRID + BASELINES:
-            run_dir = args.runs_dir / task / label.replace(", ", "-").replace(" + ", "+").replace(" ", "-")
+        chosen = [(label, flags) for label, flags in GRID + BASELINES if args.only is None or run_name(label) in only]
+        for label, flags in chosen:
+            run_dir = args.runs_dir / task / run_name(label)
             command = [sys.executable, "-m", "mapgpt_local", "run", "--data-dir", str(args.data_dir), *SAMPLES[task],
                        "--quiet", "--parallel", str(args.parallel), *flags, *args.extra,
                        *(["--limit", str(args.limit)] if args.limit else []), "--output", str(run_dir)]
@@ -92,13 +104,18 @@ def main() -> int:
         report = build_report(dirs, samples=2000, seed=0)
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
-        config = json.loads((dirs[2] / "config.json").read_text())
+        mapgpt_runs = [d for d in dirs if labels[d.name] in dict(GRID)]
+        config = json.loads((mapgpt_runs[-1] / "config.json").read_text()) if mapgpt_runs else {}
         paper = PAPER.get(task, {})
         sections += [f"## {task.upper()}: {' '.join(SAMPLES[task][1:])}" + (f", first {args.limit}" if args.limit else ""),
                      "", render_markdown(report), "Paper (`../shared/METHOD.md`):", ""]
         sections += [f"- {label}: {paper[label]}" for label, _ in GRID if label in paper] or ["- no figures given"]
-        sections += ["", f"Model of the MapGPT rows: {config.get('model_path') or config.get('model') or 'default'} "
-                     f"(backend {config.get('backend')}).", ""]
+        missing = [label for label, _ in GRID + BASELINES if label not in labels.values()]
+        if missing:
+            sections += ["", f"Not run here (`--only`): {'; '.join(missing)}."]
+        if config:
+            sections += ["", f"Model of the MapGPT rows: {config.get('model_path') or config.get('model') or 'default'} "
+                         f"(backend {config.get('backend')}).", ""]
     head = [
         "# The paper's Table 4 grid with a local model",
         "",
