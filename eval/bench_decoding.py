@@ -6,9 +6,7 @@ For each available backend it prints prompt tokens/s (fresh, nothing cached),
 generation tokens/s unconstrained and constrained (llguidance; for llama.cpp also
 its own GBNF sampler; transformers: outlines-core, after the one-off index build
 reported as grammar_compile_s), the constrained/unconstrained ratio, the share of prompt
-tokens served from the KV cache (llama.cpp: also what the older free prefix reuse,
-whose answers depended on the cache, served: ``cached_prompt_share_free_reuse``),
-and seconds per agent step and per episode of a MapGPT run on the demo episodes. Ends with one JSON line per backend holding at
+tokens served from the KV cache, and seconds per agent step and per episode of a MapGPT run on the demo episodes. Ends with one JSON line per backend holding at
 least ``backend, model, prompt_tps, unconstrained_tps, constrained_tps``.
 """
 
@@ -98,13 +96,6 @@ def bench(backend, label: str, args, data) -> dict:
         result["constrained_gbnf_tps"] = generation_tps(gbnf, bounded[: max(2, len(bounded) // 2)])
     result["constrained_ratio"] = result["constrained_tps"] / result["unconstrained_tps"] if result["unconstrained_tps"] else 0.0
     result.update(agent_figures(backend, data, args.episodes, args.thought_chars, args.planning_chars))
-    if backend.name == "llama-cpp":
-        # what the cache-independent reuse costs: the share the old free prefix reuse served
-        reset_cache(backend)
-        free_reuse = dataclasses.replace(backend, prefill_chunk=None)
-        result["cached_prompt_share_free_reuse"] = agent_figures(
-            free_reuse, data, args.episodes, args.thought_chars, args.planning_chars)["cached_prompt_share"]
-        reset_cache(backend)
     return {k: round(v, 4) if isinstance(v, float) else v for k, v in result.items()}
 
 

@@ -100,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--n-ctx", type=bounded(int, 256), default=None, help="context size (default: the registry's)")
     g.add_argument("--threads", type=POSITIVE, default=None)
     g.add_argument("--grammar-engine", default="llguidance", choices=["llguidance", "gbnf"], help="llama.cpp constraint engine")
+    g.add_argument("--weight-layout", default="plain", choices=["plain", "repacked"],
+                   help="llama.cpp text models: plain (answers independent of --parallel) or llama.cpp's CPU repacking "
+                        "(faster prompts on some CPUs; --parallel 1 only)")
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
     g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
     g.add_argument("--chat-format", default=None, help="override the registry's chat_format (e.g. llava-1-5 with --mmproj)")

@@ -41,12 +41,14 @@ def build_backend(args):
     if name == "llama-cpp":
         from .llm.llama_cpp import LlamaCppBackend
 
+        n = getattr(args, "parallel", 1) or 1
         threads = args.threads
-        if threads is None and getattr(args, "parallel", 1) > 1:
-            threads = max(1, (os.cpu_count() or 1) // args.parallel)
+        if (args.mmproj or spec.mmproj()) and n > 1:  # one model per episode in flight: split the cores
+            threads, n = threads or max(1, (os.cpu_count() or 1) // n), 1
         return LlamaCppBackend.from_spec(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
                                          grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
-                                         action_scores=args.action_scores, mmproj=args.mmproj)
+                                         action_scores=args.action_scores, mmproj=args.mmproj, sequences=n,
+                                         weight_layout=getattr(args, "weight_layout", "plain"))
     if name == "transformers":
         from .llm.hf import TransformersBackend
 
@@ -58,22 +60,29 @@ def build_backend(args):
 def build_agents(args, data: DataDir):
     """``args.parallel`` agents for that many episodes in flight, and the summarizer.
 
-    Each in-process llama.cpp agent gets its own model and context (threads split
-    between them unless ``--threads`` says otherwise); server agents each hold a
-    client of the one server; the transformers backend runs one episode at a time."""
+    In-process llama.cpp agents share one model and one context, a sequence each
+    (a multimodal model gets one model per agent instead, the threads split between
+    them); server agents each hold a client of the one server; the transformers
+    backend runs one episode at a time."""
     n = getattr(args, "parallel", 1) or 1
     if n > 1 and args.agent == "mapgpt" and args.backend == "transformers":
         raise MapGPTError("--parallel runs one transformers model per episode in flight, which this backend "
                           "does not do yet: use --parallel 1, or serve the model (vLLM, SGLang) and use "
                           "--backend openai")
+    if n > 1 and args.agent == "mapgpt" and args.backend == "llama-cpp" and getattr(args, "weight_layout", "plain") == "repacked":
+        raise MapGPTError("--parallel with --weight-layout repacked would make answers depend on the episodes in "
+                          "flight (repacked kernels round differently for batches): use the plain layout")
     agent, summarize = build_agent(args, data)
     if n > 1 and isinstance(getattr(getattr(agent, "backend", None), "script", None), list):
         raise MapGPTError("--parallel with a scripted backend needs a script keyed by episode id "
                           "(a plain list is answered in arrival order)")
-    return [agent] + [build_agent(args, data)[0] for _ in range(n - 1)], summarize
+    backend = getattr(agent, "backend", None)
+    siblings = backend.siblings() if n > 1 and hasattr(backend, "siblings") else []
+    others = [build_agent(args, data, backend=b)[0] for b in siblings]
+    return [agent] + others + [build_agent(args, data)[0] for _ in range(n - 1 - len(others))], summarize
 
 
-def build_agent(args, data: DataDir):
+def build_agent(args, data: DataDir, backend=None):
     """The agent, and the function that adds its run-level figures to metrics.json."""
     if args.agent != "mapgpt":
         cls = BASELINES[args.agent]
@@ -111,7 +120,7 @@ def build_agent(args, data: DataDir):
     templates = PromptTemplates.load(args.prompts)
     if config.constrained:
         check_grammars(config, args.grammars)
-    agent = MapGPTAgent(build_backend(args), observer, templates, config)
+    agent = MapGPTAgent(backend or build_backend(args), observer, templates, config)
     return agent, summarize_runs
 
 

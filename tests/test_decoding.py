@@ -1,6 +1,5 @@
 """Rendered answer constraints, checked without a model."""
 
-import json
 import re
 
 import pytest

@@ -220,3 +220,46 @@ def test_a_broken_chat_template_names_the_model(backend):
             metadata.pop("tokenizer.chat_template", None)
         else:
             metadata["tokenizer.chat_template"] = saved
+
+
+def test_sequences_in_one_context_answer_as_one_sequence_alone(demo):
+    """Three episodes' requests on three sequences of one context, from three threads
+    at once (their tokens evaluated in shared batches), answer byte for byte as the
+    same requests one after another on a context of one sequence."""
+    import threading
+
+    from mapgpt_local.llm.llama_cpp import LlamaCppBackend
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    _require("llama_cpp")
+    spec = ModelRegistry.load().resolve(None, "llama-cpp")
+    requests = [short(r, temperature=0.7 * (i % 2), seed=i) for i, r in enumerate(varied_requests(demo, 9))]
+    alone = LlamaCppBackend.from_spec(spec, n_ctx=2048, action_scores=True)
+    expected = [alone.complete(r) for r in requests]
+    first = LlamaCppBackend.from_spec(spec, n_ctx=2048, action_scores=True, sequences=3)
+    family = [first, *first.siblings()]
+    got: dict[int, object] = {}
+
+    def serve(k):
+        for i in range(k, len(requests), 3):
+            got[i] = family[k].complete(requests[i])
+
+    threads = [threading.Thread(target=serve, args=(k,)) for k in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert [got[i].text for i in range(len(requests))] == [c.text for c in expected]
+    assert [got[i].option_scores for i in range(len(requests))] == [c.option_scores for c in expected]
+    assert max(first.sequence.context.batches) > 1  # tokens of several sequences did share a batch
+    # a sequence that starts a new prompt takes the task description from another's cache
+    assert any(got[i].cached_tokens > 0 for i in range(3, len(requests)))
+
+
+def test_an_unknown_llama_cpp_python_version_is_one_clear_error():
+    import types
+
+    from mapgpt_local.llm.llama_cpp_internals import check_version
+
+    with pytest.raises(ModelError, match=r"llama-cpp-python 0\.4\.0 is not supported.*tested with 0\.3\.36"):
+        check_version(types.SimpleNamespace(__version__="0.4.0"))

@@ -149,7 +149,8 @@ def test_images_go_first_and_the_text_names_them_in_order(vision_backend, demo):
     """Llava-family templates put all images before any text, so the images come
     first, in order, and the step text's first line lists their labels; each image
     fills its projector positions in the evaluated prompt."""
-    from mapgpt_local.llm.llama_cpp import IMAGE_POSITION, handler_prompt
+    from mapgpt_local.llm.llama_cpp import handler_prompt
+    from mapgpt_local.llm.llama_cpp_internals import IMAGE_POSITION
 
     request = short(next(r for r in varied_requests(demo, 20, one_stage=True) if len(r.images) >= 3))
     text = handler_prompt(vision_backend.llm.chat_handler, request.system, request.user, len(request.images))

@@ -72,3 +72,18 @@ def test_parallel_llama_cpp_answers_as_sequential(tmp_path):
     assert run_cli(*args, "--output", tmp_path / "seq") == 0
     assert run_cli(*args, "--parallel", "3", "--output", tmp_path / "par") == 0
     same_results(tmp_path / "seq", tmp_path / "par")
+
+
+def test_parallel_with_repacked_weights_is_refused(tmp_path, capsys):
+    assert run_cli("run", "--parallel", "2", "--weight-layout", "repacked", "--output", tmp_path / "r", "--quiet") == 2
+    assert "depend on the episodes in flight" in capsys.readouterr().err
+
+
+@pytest.mark.llama
+def test_parallel_llama_cpp_answers_as_sequential_on_20_real_episodes(real_data, tmp_path):
+    pytest.importorskip("llama_cpp")
+    args = ["run", "--dataset", "r2r", "--data-dir", real_data.root, "--sample", "20", "--max-actions", "2", "--quiet",
+            "--thought-chars", "40", "--planning-chars", "20", "--max-tokens", "48"]
+    assert run_cli(*args, "--output", tmp_path / "seq") == 0
+    assert run_cli(*args, "--parallel", "8", "--output", tmp_path / "par") == 0
+    same_results(tmp_path / "seq", tmp_path / "par")

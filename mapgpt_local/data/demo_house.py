@@ -9,7 +9,6 @@ from __future__ import annotations
 import json
 import math
 import sys
-from collections import Counter
 from pathlib import Path
 
 from ..sim.geometry import elevation_between, heading_between, heading_bin, elevation_level, view_index
@@ -261,7 +260,6 @@ def write_images(root: Path) -> int:
     table = _object_table()
     count = 0
     for src, views in neighbour_views().items():
-        here = PLACES[src][:3]
         for ix, dst in views.items():
             room = PLACES[dst][3]
             img = Image.new("RGB", (96, 72), ROOM_LOOK[room][1])

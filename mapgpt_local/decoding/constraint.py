@@ -62,6 +62,53 @@ class AnswerConstraint:
     def tags(self) -> set[str]:
         return {"planning"} if self.planning else set()
 
+    def field_end(self, text: str) -> str | None:
+        """The character that must end the free-text field open at the end of
+        ``text`` once it has reached its bound (newline, or the closing quote of a
+        JSON answer); None within bounds or outside a field. For engines whose
+        grammar cannot carry the bounds (outlines-core's regex)."""
+        json_mode = self.response_format == "json"
+        field = open_field(text, json_mode)
+        if field is None:
+            return None
+        name, value = field
+        bound = {"thought": self.thought_chars, "distance": self.distance_chars, "planning": self.planning_chars}[name]
+        return None if len(value) < bound else ('"' if json_mode else "\n")
+
+
+# The action rule, for answers no grammar shapes: an answer ends at its action
+# line, and the option scores are read where the action letter goes.
+_ANSWER_DONE = re.compile(r"Action\W{0,6}\s*[A-Za-z](?![A-Za-z])")
+_ACTION_SLOT = re.compile(r"(Action:\s?|\"Action\":\s*\")$")
+
+
+def answer_finished(text: str) -> bool:
+    """Unconstrained text: stop once an ``Action: X`` has been written."""
+    return _ANSWER_DONE.search(text.rsplit("\n", 1)[-1]) is not None
+
+
+def at_action_slot(text: str) -> bool:
+    """True when the next token is the action letter (``Action: `` just written)."""
+    return _ACTION_SLOT.search(text) is not None
+
+
+_FIELD_START = {
+    False: re.compile(r"(Thought|Distance|New Planning): "),
+    True: re.compile(r'"(Thought|New Planning)"\s*:\s*"'),
+}
+_FIELD_NAMES = {"Thought": "thought", "Distance": "distance", "New Planning": "planning"}
+
+
+def open_field(text: str, json_mode: bool) -> tuple[str, str] | None:
+    """The free-text field being written at the end of ``text``, and its value so far."""
+    starts = list(_FIELD_START[json_mode].finditer(text))
+    if not starts:
+        return None
+    last = starts[-1]
+    value = text[last.end():]
+    closed = re.search(r'(?<!\\)"', value) if json_mode else "\n" in value
+    return None if closed else (_FIELD_NAMES[last.group(1)], value)
+
 
 GRAMMAR_FILES = ("answer.gbnf", "answer_json.gbnf", "answer.regex", "answer.schema.json")
 

@@ -13,21 +13,13 @@ from pathlib import Path
 import numpy as np
 
 from ..decoding.constraint import render_json_schema, render_regex
+from ..decoding.loop import decode_answer
+from ..decoding.matchers import FreeText, OutlinesMatcher
 from ..errors import ModelError
 from .base import Completion, CompletionRequest
 from .layout import completion_text
 from .registry import ModelSpec
-from .sampling import (
-    PREFILL_CHUNK,
-    aligned_batches,
-    aligned_reuse,
-    answer_finished,
-    apply_bitmask,
-    at_action_slot,
-    option_probabilities,
-    reusable_prefix,
-    sample_token,
-)
+from .prefill import PREFILL_CHUNK, aligned_batches, aligned_reuse, reusable_prefix
 
 
 def _import_stack():
@@ -148,19 +140,8 @@ class TransformersBackend:
             raise ModelError(f"{self.model} has no token for the option letters {missing}: action scores need one")
         return {l: texts[l][0] for l in labels}
 
-    def _field_enders(self, text: str, constraint) -> np.ndarray | None:
-        """Past a free-text field's character bound, the tokens that end the field
-        (None while within bounds or outside a field)."""
-        json_mode = constraint.response_format == "json"
-        open_field = _open_field(text, json_mode)
-        if open_field is None:
-            return None
-        name, value = open_field
-        bound = {"thought": constraint.thought_chars, "distance": constraint.distance_chars,
-                 "planning": constraint.planning_chars}[name]
-        if len(value) < bound:
-            return None
-        end = '"' if json_mode else "\n"
+    def _ending_tokens(self, end: str) -> np.ndarray:
+        """The ids of the tokens whose text holds ``end`` (what may close a field)."""
         if end not in self._enders:
             self._enders[end] = np.array(sorted(i for t, ids in self._texts().items() if end in t for i in ids),
                                          dtype=np.int64)
@@ -203,10 +184,13 @@ class TransformersBackend:
                 raise ModelError(f"model {self.model} cannot follow the answer grammar: {exc}") from None
         return self._indexes[regex]
 
-    def _guide_for(self, request: CompletionRequest):
+    def matcher(self, constraint):
+        """The decoding loop's matcher for ``constraint`` (None: unconstrained)."""
+        if constraint is None:
+            return FreeText()
         from outlines_core import Guide
 
-        return Guide(self.compile_constraint(request.constraint))
+        return OutlinesMatcher(Guide(self.compile_constraint(constraint)), constraint, self._ending_tokens)
 
     # -- generation --------------------------------------------------------
     def _inputs(self, request: CompletionRequest):
@@ -283,53 +267,37 @@ class TransformersBackend:
         return 0
 
     def complete(self, request: CompletionRequest) -> Completion:
-        torch, _ = _import_stack()
         started = time.perf_counter()
-        logits_t, cached, n_in = self._prefill(self._inputs(request))
+        logits, cached, n_in = self._prefill(self._inputs(request))
         prefill = time.perf_counter() - started
-        guide = self._guide_for(request) if request.constraint is not None else None
-        labels = request.option_labels
-        rng = np.random.default_rng(request.seed)
         eos = set(np.atleast_1d(self.model_obj.generation_config.eos_token_id or self.tokenizer.eos_token_id or []).tolist())
-        out: list[int] = []
-        text, scores, stop_reason = "", None, "length"
-        for _ in range(request.token_budget(n_in, self.context_size)):
-            logits = logits_t.float().numpy()
-            if self.action_scores and scores is None and labels and at_action_slot(text):
-                scores = option_probabilities(logits, self._letter_token_ids(labels))
-            token = sample_token(logits, request.temperature, rng)
-            if guide is not None:
-                token = self._constrain(guide, token, logits, text, request, rng)
-            if token in eos:  # under a guide, only allowed once the answer is complete
-                stop_reason = "stop"
-                break
-            if guide is not None:
-                guide.advance(token, return_tokens=False)
-            out.append(token)
-            text = self.tokenizer.decode(out, skip_special_tokens=True)
-            if guide is None and answer_finished(text):
-                stop_reason = "stop"
-                break
-            logits_t = self._forward(torch.tensor([[token]]))
-            self._held.append(token)
-        return Completion(text, n_in, len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
+        letters = (lambda: self._letter_token_ids(request.option_labels)) if self.action_scores else None
+        answer = decode_answer(_Source(self, logits, eos), self.matcher(request.constraint),
+                               budget=request.token_budget(n_in, self.context_size), temperature=request.temperature,
+                               rng=np.random.default_rng(request.seed), labels=request.option_labels, letter_tokens=letters)
+        return Completion(answer.text, n_in, len(answer.tokens), time.perf_counter() - started, cached,
+                          answer.option_scores, answer.stop_reason, prefill)
 
-    def _constrain(self, guide, token: int, logits: np.ndarray, text: str, request, rng) -> int:
-        """Keep a draw the guide accepts (exact, by rejection sampling); otherwise
-        redraw under the full token mask, narrowed to field-ending tokens past a bound."""
-        enders = self._field_enders(text, request.constraint)
-        if guide.accepts_tokens([token]) and (enders is None or bool(np.any(enders == token))):
-            return token
-        bitmask = np.zeros((logits.shape[0] + 31) // 32, dtype=np.int32)
-        guide.write_mask_into(bitmask.ctypes.data, bitmask.size, 4)
-        masked = logits.copy()
-        apply_bitmask(masked, bitmask.tobytes())
-        if enders is not None:
-            narrowed = np.full_like(masked, -np.inf)
-            narrowed[enders] = masked[enders]
-            if np.isfinite(narrowed).any():
-                masked = narrowed
-        return sample_token(masked, request.temperature, rng)
+
+class _Source:
+    """The decoding loop's view of the model: logits after the held tokens."""
+
+    def __init__(self, backend: TransformersBackend, logits, eos: set[int]):
+        self._backend, self._logits, self._eos = backend, logits, eos
+
+    def logits(self) -> np.ndarray:
+        return self._logits.float().numpy().copy()
+
+    def feed(self, tokens: list[int]) -> None:
+        torch, _ = _import_stack()
+        self._logits = self._backend._forward(torch.tensor([tokens]))
+        self._backend._held.extend(tokens)
+
+    def is_end(self, token: int) -> bool:
+        return token in self._eos
+
+    def text(self, tokens: list[int]) -> str:
+        return self._backend.tokenizer.decode(tokens, skip_special_tokens=True)
 
 
 _BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")
@@ -363,24 +331,6 @@ def token_texts(tokenizer) -> dict[str, list[int]]:
         if text:
             texts.setdefault(text, []).append(tid)
     return texts
-
-
-_FIELD_START = {
-    False: re.compile(r"(Thought|Distance|New Planning): "),
-    True: re.compile(r'"(Thought|New Planning)"\s*:\s*"'),
-}
-_FIELD_NAMES = {"Thought": "thought", "Distance": "distance", "New Planning": "planning"}
-
-
-def _open_field(text: str, json_mode: bool) -> tuple[str, str] | None:
-    """The free-text field being written at the end of ``text``, and its value so far."""
-    starts = list(_FIELD_START[json_mode].finditer(text))
-    if not starts:
-        return None
-    last = starts[-1]
-    value = text[last.end():]
-    closed = re.search(r'(?<!\\)"', value) if json_mode else "\n" in value
-    return None if closed else (_FIELD_NAMES[last.group(1)], value)
 
 
 def _is_multimodal(path: Path) -> bool:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import contextlib
+import dataclasses
 import os
 import time
 import warnings
@@ -13,36 +13,16 @@ from pathlib import Path
 import numpy as np
 
 from ..decoding.constraint import render_checked_gbnf, render_lark
+from ..decoding.loop import decode_answer
+from ..decoding.matchers import FreeText, LLGuidanceMatcher
 from ..errors import ModelError
+from . import llama_cpp_internals as internals
 from .base import Completion, CompletionRequest
 from .layout import completion_text, messages
+from .prefill import PREFILL_CHUNK, aligned_batches, aligned_reuse, reusable_prefix
 from .registry import ModelSpec
-from .sampling import (
-    PREFILL_CHUNK,
-    aligned_batches,
-    aligned_reuse,
-    answer_finished,
-    apply_bitmask,
-    at_action_slot,
-    common_prefix,
-    option_probabilities,
-    reusable_prefix,
-    sample_token,
-    single_option_scores,
-)
 
-
-@contextlib.contextmanager
-def _quiet_stderr():
-    """llama.cpp writes its load log to fd 2 directly; hide it unless loading fails."""
-    fd = os.dup(2)
-    with open(os.devnull, "w") as devnull:
-        os.dup2(devnull.fileno(), 2)
-        try:
-            yield
-        finally:
-            os.dup2(fd, 2)
-            os.close(fd)
+_quiet_stderr = internals.quiet_stderr
 
 
 def check_gguf(path: Path) -> None:
@@ -79,30 +59,9 @@ def vision_chat_handler(chat_format: str, projector: Path):
         return getattr(llama_chat_format, name)(clip_model_path=str(projector), verbose=False)
 
 
-def _load_projector(handler, llm, projector: Path, model: Path) -> None:
-    """Load the projector now rather than at the first image (the handler loads it
-    lazily), so a mismatched or corrupt file fails before any episode runs."""
-    init = getattr(handler, "_init_mtmd_context", None)
-    if init is None:
-        import llama_cpp
-
-        raise ModelError(f"llama-cpp-python {llama_cpp.__version__} has vision handlers without libmtmd; "
-                         "the multimodal path needs one that has it (0.3.36 is tested)")
-    try:
-        with _quiet_stderr():
-            init(llm)
-    except ValueError as exc:
-        raise ModelError(f"llama.cpp could not load the projector {projector} for {model}: {exc} "
-                         "(is it this model's projector? its output size must equal the model's embedding size)") from None
-
-
-IMAGE_POSITION = -1  # what input_ids hold where an image was evaluated: never a token, so never a reusable prefix
-
-
 def handler_prompt(handler, system: str, user: str, n_images: int) -> str:
     """The vision chat handler's own prompt text for the images (first, in order)
     and the step text, with the projector's media marker where each image goes."""
-    import llama_cpp.mtmd_cpp as mtmd
     from jinja2.sandbox import ImmutableSandboxedEnvironment
 
     urls = [f"mapgpt-image-{i}" for i in range(n_images)]
@@ -111,89 +70,29 @@ def handler_prompt(handler, system: str, user: str, n_images: int) -> str:
     # a dict, because some handlers' templates name the handler as `self`, which render() takes as itself
     text = template.render({"messages": [{"role": "system", "content": system}, {"role": "user", "content": content}],
                             "add_generation_prompt": True, "eos_token": "", "bos_token": "", "self": handler})
-    marker = mtmd.mtmd_default_marker().decode()
+    marker = internals.media_marker()
     for url in urls:
         text = text.replace(url, marker)
     return text
 
 
-@contextlib.contextmanager
-def _mtmd_chunks(handler, text: str, paths: list[Path], add_special: bool = True):
-    """``text`` (with one media marker per image) and the images, tokenized by the
-    projector's mtmd context; yields the list of chunks, freed afterwards."""
-    import ctypes
-
-    import llama_cpp.mtmd_cpp as mtmd
-
-    bitmaps, chunks = [], mtmd.mtmd_input_chunks_init()
-    try:
-        for path in paths:
-            data = Path(path).read_bytes()
-            with _quiet_stderr():
-                bitmap = mtmd.mtmd_helper_bitmap_init_from_buf(
-                    handler.mtmd_ctx, (ctypes.c_uint8 * len(data)).from_buffer(bytearray(data)), len(data), False)
-            if bitmap is None:
-                raise ModelError(f"llama.cpp could not decode the image {path}")
-            bitmaps.append(bitmap)
-        encoded = text.encode()
-        inp = mtmd.mtmd_input_text()
-        inp.text, inp.text_len, inp.add_special, inp.parse_special = encoded, len(encoded), add_special, True
-        with _quiet_stderr():
-            status = mtmd.mtmd_tokenize(handler.mtmd_ctx, chunks, ctypes.byref(inp),
-                                        (mtmd.mtmd_bitmap_p_ctypes * len(bitmaps))(*bitmaps), len(bitmaps))
-        if status != 0:
-            raise ModelError(f"llama.cpp could not tokenize the prompt with its {len(paths)} images (mtmd_tokenize: {status})")
-        yield [mtmd.mtmd_input_chunks_get(chunks, i) for i in range(mtmd.mtmd_input_chunks_size(chunks))]
-    finally:
-        mtmd.mtmd_input_chunks_free(chunks)
-        for bitmap in bitmaps:
-            mtmd.mtmd_bitmap_free(bitmap)
-
-
-def _chunk_text_tokens(chunk) -> list[int] | None:
-    """A text chunk's tokens; None for an image chunk."""
-    import ctypes
-
-    import llama_cpp.mtmd_cpp as mtmd
-
-    if mtmd.mtmd_input_chunk_get_type(chunk) != mtmd.MTMD_INPUT_CHUNK_TYPE_TEXT:
-        return None
-    n = ctypes.c_size_t()
-    ptr = mtmd.mtmd_input_chunk_get_tokens_text(chunk, ctypes.byref(n))
-    return [ptr[i] for i in range(n.value)]
-
-
-class _ScoreRecorder:
-    """A llama-cpp-python logits processor that only watches: at ``Action:`` it
-    records the option letters' probabilities from the raw logits (it runs before
-    llama.cpp's grammar sampler) and passes the logits on unchanged."""
-
-    def __init__(self, llm, prompt_length: int, letters: dict[str, int]):
-        self.llm, self.prompt_length, self.letters = llm, prompt_length, letters
-        self.scores: dict[str, float] | None = single_option_scores(list(letters))
-
-    def __call__(self, input_ids: np.ndarray, logits: np.ndarray) -> np.ndarray:
-        if self.scores is None and self.letters:
-            text = self.llm.detokenize([int(t) for t in input_ids[self.prompt_length:]]).decode(errors="ignore")
-            if at_action_slot(text):
-                self.scores = option_probabilities(np.asarray(logits), self.letters)
-        return logits
-
-
 @dataclass
 class LlamaCppBackend:
-    """One loaded GGUF model.
+    """A GGUF model on one sequence of a llama.cpp context.
 
-    The prompt's longest common prefix with what the context already holds is
-    not evaluated again (the task description is shared by every step), and the
-    count of those tokens is reported as ``cached_tokens``. With a projector, the
-    vision chat handler supplies the chat template and the mtmd context; images are
-    evaluated through mtmd and the answer sampled by the same loop.
-    ``grammar_engine`` is ``llguidance`` (token masks computed by llguidance in
-    our own sampling loop) or ``gbnf`` (llama.cpp's built-in grammar sampler).
+    Text prompts: ``llm`` is a vocabulary-only ``Llama`` (tokenizer, chat template)
+    and the weights decode in a ``SequenceContext`` of their own, with one sequence
+    per episode in flight (``siblings``); a prompt's common prefix with what its
+    sequence holds, or failing that with another sequence (the task description),
+    is not evaluated again, and counted as ``cached_tokens``. With a projector,
+    ``llm`` is the full model with its vision chat handler, which supplies the chat
+    template and the mtmd context. Either way the answer comes from the one
+    decoding loop (``decoding.loop``) under an llguidance matcher or llama.cpp's
+    own GBNF sampler (``grammar_engine``).
     """
 
     llm: object
+    sequence: object
     model: str
     context_size: int
     grammar_engine: str = "llguidance"
@@ -201,45 +100,62 @@ class LlamaCppBackend:
     action_scores: bool = False
     chat_format: str = "auto"
     seed: int = 0
-    multimodal: bool = False
+    weights: object | None = None
     name: str = "llama-cpp"
     _lltokenizer: object = field(default=None, init=False, repr=False)
     _letter_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
-    prefill_chunk: int | None = PREFILL_CHUNK  # None: reuse any prefix (answers then depend on the cache)
-    _whole_chunks: int = field(default=0, init=False, repr=False)
+
+    @property
+    def multimodal(self) -> bool:
+        return self.weights is None
 
     @classmethod
     def from_spec(cls, spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance",
-                  grammar_dir=None, action_scores=False, mmproj=None) -> "LlamaCppBackend":
+                  grammar_dir=None, action_scores=False, mmproj=None, sequences: int = 1,
+                  weight_layout: str = "plain") -> "LlamaCppBackend":
+        """The backend on sequence 0; ``siblings()`` gives the other ``sequences``
+        (text prompts only: a multimodal model holds one)."""
         try:
-            from llama_cpp import Llama
+            import llama_cpp
         except ImportError:
             raise ModelError("llama-cpp-python is not installed: pip install -e '.[llama]'") from None
+        internals.check_version(llama_cpp)
         path = spec.locate()
         check_gguf(path)
         projector = Path(mmproj) if mmproj else spec.mmproj()
-        handler = None
+        n_ctx = n_ctx or spec.context_size
+        threads = threads or os.cpu_count()
         if projector is not None:
             check_gguf(projector)
             handler = vision_chat_handler(spec.chat_format, projector)
-        n_ctx = n_ctx or spec.context_size
-        try:
-            with _quiet_stderr():
-                llm = Llama(model_path=str(path), n_ctx=n_ctx, n_threads=threads or os.cpu_count(), seed=seed,
-                            verbose=False, chat_handler=handler)
-        except ValueError as exc:
-            raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
-        backend = cls(llm, spec.name, n_ctx, grammar_engine, grammar_dir, action_scores, spec.chat_format, seed,
-                      multimodal=handler is not None)
-        if handler is None:
-            backend.prompt_text("system", "user")  # a broken chat template fails here, not in the first episode
-        if handler is not None:
-            _load_projector(handler, llm, projector, path)
+            llm = _load_llama(path, n_ctx=n_ctx, n_threads=threads, seed=seed, chat_handler=handler)
+            backend = cls(llm, internals.LlamaObjectSequence(llm), spec.name, n_ctx, grammar_engine, grammar_dir,
+                          action_scores, spec.chat_format, seed)
+            internals.load_projector(handler, llm, projector, path)
             # Free the projector while Python can still run the handler's cleanup;
             # left to interpreter shutdown it fails writing to a closed stdout.
             weakref.finalize(backend, llm.close)
+            return backend
+        llm = _load_llama(path, vocab_only=True)
+        weights = internals.Weights(path, repacked=weight_layout == "repacked")
+        context = internals.SequenceContext(weights, sequences, n_ctx, threads)
+        backend = cls(llm, context.sequences[0], spec.name, n_ctx, grammar_engine, grammar_dir, action_scores,
+                      spec.chat_format, seed, weights)
+        backend.prompt_text("system", "user")  # a broken chat template fails here, not in the first episode
         return backend
+
+    def siblings(self) -> list["LlamaCppBackend"]:
+        """Backends on the context's other sequences (same model, same settings)."""
+        if self.multimodal:
+            return []
+        others = []
+        for sequence in self.sequence.context.sequences:
+            if sequence is not self.sequence:
+                other = dataclasses.replace(self, sequence=sequence)
+                other._lltokenizer, other._letter_tokens = self._lltokenizer, self._letter_tokens
+                others.append(other)
+        return others
 
     # -- text and tokens --------------------------------------------------
     def prompt_text(self, system: str, user: str) -> str:
@@ -281,17 +197,8 @@ class LlamaCppBackend:
     def _image_positions(self, path: Path) -> int:
         """Prompt positions the projector gives one image, wrapper tokens of models
         that use them included (tokenized by mtmd, not encoded)."""
-        import llama_cpp.mtmd_cpp as mtmd
-
-        handler = self.llm.chat_handler
-        with _mtmd_chunks(handler, mtmd.mtmd_default_marker().decode(), [path], add_special=False) as chunks:
-            return sum(int(mtmd.mtmd_input_chunk_get_n_tokens(c)) for c in chunks)
-
-    def _logits(self) -> np.ndarray:
-        import llama_cpp
-
-        ptr = llama_cpp.llama_get_logits(self.llm.ctx)
-        return np.ctypeslib.as_array(ptr, shape=(self.llm.n_vocab(),)).copy()
+        with internals.mtmd_chunks(self.llm.chat_handler, internals.media_marker(), [path], add_special=False) as chunks:
+            return sum(internals.chunk_positions(c) for c in chunks)
 
     def _letter_token_ids(self, labels) -> dict[str, int]:
         """The token that is exactly each letter: what follows ``Action: `` (the
@@ -322,102 +229,79 @@ class LlamaCppBackend:
 
     def reset_cache(self) -> None:
         """Forget the evaluated prompt: the next one is evaluated from scratch."""
-        self.llm.n_tokens = 0
-        self._whole_chunks = 0
+        self.sequence.keep(0)
 
     def compile_constraint(self, constraint):
-        """An llguidance matcher for this answer shape and option set (cheap: the
-        token masks are computed lazily while decoding)."""
-        import llama_cpp
+        """The decoding loop's matcher for this answer shape and option set (cheap:
+        llguidance computes token masks lazily while decoding)."""
+        if constraint is None:
+            return FreeText()
+        if self.grammar_engine == "gbnf":
+            return internals.GBNFMatcher(self._vocab_owner(), render_checked_gbnf(constraint, self.grammar_dir))
         import llguidance
         import llguidance.llamacpp
 
         if self._lltokenizer is None:
-            vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
             with warnings.catch_warnings():  # it calls a deprecated alias once per vocabulary entry
                 warnings.simplefilter("ignore", DeprecationWarning)
-                self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(vocab)
-        matcher = llguidance.LLMatcher(self._lltokenizer, render_lark(constraint, self.grammar_dir))
-        if matcher.is_error():
-            raise ModelError(f"llguidance rejected the answer grammar: {matcher.get_error()}")
-        return matcher
+                self._lltokenizer = llguidance.llamacpp.lltokenizer_from_vocab(self._vocab_owner().vocab)
+        return LLGuidanceMatcher(llguidance.LLMatcher(self._lltokenizer, render_lark(constraint, self.grammar_dir)))
+
+    def _vocab_owner(self):
+        return self.weights if self.weights is not None else internals.Vocabulary.of(self.llm)
 
     # -- generation --------------------------------------------------------
     def _prefill(self, tokens: list[int]) -> int:
-        """Evaluate ``tokens``, reusing whole cached chunks of the common prefix;
+        """Evaluate ``tokens``, reusing whole cached chunks of the common prefix
+        (this sequence's, or another's: the task description is evaluated once);
         returns how many positions came from the cache. The answer then depends on
         the prompt alone, not on what the context held before (``aligned_batches``)."""
-        common = reusable_prefix(self._held_tokens(), tokens, self.context_size)
-        if self.prefill_chunk is None:  # any common prefix, the rest in one go: for measurements only
-            prefix = self._keep_prefix(common)
-            self.llm.eval(tokens[prefix:])
-            return prefix
-        prefix = self._keep_prefix(aligned_reuse(common, self._whole_chunks, self.prefill_chunk))
-        self._eval_aligned(tokens, prefix)
-        # the last position is evaluated again for its logits by llama.cpp's own sampler
-        self._whole_chunks = ((len(tokens) - 1) // self.prefill_chunk) * self.prefill_chunk
+        seq = self.sequence
+        own = aligned_reuse(self._common(seq.held, tokens), seq.whole_chunks)
+        prefix = seq.adopt(lambda held, whole: aligned_reuse(self._common(held, tokens), whole), own)
+        if prefix is None:
+            seq.keep(own)
+            prefix = len(seq.held)
+        self._evaluate_aligned(tokens, prefix)
+        # the last position's logits are needed: never reused, so always evaluated
+        seq.whole_chunks = ((len(tokens) - 1) // PREFILL_CHUNK) * PREFILL_CHUNK
         return prefix
 
-    def _eval_aligned(self, tokens: list[int], start: int) -> None:
-        """Evaluate ``tokens[start:]`` (``start`` positions are in the context) in the
-        aligned batches."""
-        for a, b in aligned_batches(start, len(tokens), self.prefill_chunk or PREFILL_CHUNK):
-            self.llm.eval(tokens[a:b])
+    def _common(self, held: list[int], tokens: list[int]) -> int:
+        return reusable_prefix(held, tokens, self.context_size, common=self.llm.longest_token_prefix)
 
-    def _held_tokens(self) -> list[int]:
-        return self.llm.input_ids[: self.llm.n_tokens].tolist()
-
-    def _keep_prefix(self, prefix: int) -> int:
-        """Drop what the context holds past ``prefix`` tokens; returns how many it kept."""
-        import llama_cpp
-
-        memory = llama_cpp.llama_get_memory(self.llm.ctx)
-        if prefix and not llama_cpp.llama_memory_seq_rm(memory, 0, prefix, -1):
-            prefix = 0  # this context cannot drop a suffix: start over
-        if prefix == 0:
-            llama_cpp.llama_memory_clear(memory, True)
-        self.llm.n_tokens = prefix
-        return prefix
+    def _evaluate_aligned(self, tokens: list[int], start: int) -> None:
+        """Evaluate ``tokens[start:]`` (``start`` positions are held) in the aligned batches."""
+        for a, b in aligned_batches(start, len(tokens)):
+            self.sequence.evaluate(tokens[a:b])
 
     def _prefill_with_images(self, request: CompletionRequest) -> tuple[list[int], int]:
         """Evaluate a prompt with images: the vision chat handler's template, the
         projector's tokenization, images through mtmd, text through llama. The text
         before the first image (the task description) reuses the context's common
         prefix as text prompts do; the rest is evaluated every step. Returns the
-        prompt as input_ids holds it (IMAGE_POSITION where images went) and the
+        prompt as the sequence holds it (IMAGE_POSITION where images went) and the
         number of cached positions."""
-        import ctypes
-
-        import llama_cpp
-        import llama_cpp.mtmd_cpp as mtmd
-
-        llm, handler = self.llm, self.llm.chat_handler
+        seq, handler = self.sequence, self.llm.chat_handler
         text = handler_prompt(handler, request.system, request.user, len(request.images))
-        with _mtmd_chunks(handler, text, [path for _, path in request.images]) as chunks:
-            positions = sum(int(mtmd.mtmd_input_chunk_get_n_tokens(c)) for c in chunks)
+        with internals.mtmd_chunks(handler, text, [path for _, path in request.images]) as chunks:
+            positions = sum(internals.chunk_positions(c) for c in chunks)
             if positions + 1 > self.context_size:
                 raise ModelError(f"prompt of {positions} positions ({len(request.images)} images included) "
                                  f"does not fit the context of {self.context_size}")
-            first = _chunk_text_tokens(chunks[0]) or []
+            first = internals.chunk_text_tokens(chunks[0]) or []
             # the first text chunk may be reused whole: an image follows it, so no logits are needed there
-            chunk = self.prefill_chunk or PREFILL_CHUNK
-            prefix = self._keep_prefix(aligned_reuse(common_prefix(self._held_tokens(), first), self._whole_chunks, chunk))
-            self._eval_aligned(first, prefix)
-            self._whole_chunks = (len(first) // chunk) * chunk
+            seq.keep(aligned_reuse(self.llm.longest_token_prefix(seq.held, first), seq.whole_chunks))
+            prefix = len(seq.held)
+            self._evaluate_aligned(first, prefix)
+            seq.whole_chunks = (len(first) // PREFILL_CHUNK) * PREFILL_CHUNK
             for chunk in chunks[1 if first else 0:]:
-                tokens = _chunk_text_tokens(chunk)
+                tokens = internals.chunk_text_tokens(chunk)
                 if tokens is not None:
-                    llm.eval(tokens)
-                    continue
-                start, end = llm.n_tokens, llama_cpp.llama_pos(0)
-                with _quiet_stderr():
-                    status = mtmd.mtmd_helper_eval_chunk_single(handler.mtmd_ctx, llm.ctx, chunk, start, 0, llm.n_batch,
-                                                                False, ctypes.byref(end))
-                if status != 0:
-                    raise ModelError(f"llama.cpp could not evaluate an image of the prompt (mtmd: {status})")
-                llm.input_ids[start:end.value] = IMAGE_POSITION
-                llm.n_tokens = end.value
-        return llm.input_ids[: llm.n_tokens].tolist(), prefix
+                    seq.evaluate(tokens)
+                else:
+                    seq.evaluate_image(handler, chunk)
+        return seq.held, prefix
 
     def complete(self, request: CompletionRequest) -> Completion:
         started = time.perf_counter()
@@ -428,76 +312,48 @@ class LlamaCppBackend:
             tokens = self.tokenize(self.prompt_text(request.system, request.user))
             cached = self._prefill(tokens)
         prefill = time.perf_counter() - started
-        if request.constraint is not None and self.grammar_engine == "gbnf":
-            return self._complete_gbnf(request, tokens, started, cached, prefill)
-        matcher = self.compile_constraint(request.constraint) if request.constraint is not None else None
-        budget = request.token_budget(len(tokens), self.context_size)
-        out, scores, stop_reason = self._decode(matcher, request.option_labels, budget, request.temperature,
-                                                np.random.default_rng(request.seed))
-        text = self.llm.detokenize(out).decode(errors="ignore")
-        return Completion(text, len(tokens), len(out), time.perf_counter() - started, cached, scores, stop_reason, prefill)
+        matcher = self.compile_constraint(request.constraint)
+        letters = (lambda: self._letter_token_ids(request.option_labels)) if self.action_scores else None
+        with self.sequence.generating():
+            answer = decode_answer(_Source(self.sequence, self.llm), matcher,
+                                   budget=request.token_budget(len(tokens), self.context_size),
+                                   temperature=request.temperature, rng=np.random.default_rng(request.seed),
+                                   labels=request.option_labels, letter_tokens=letters)
+        return Completion(answer.text, len(tokens), len(answer.tokens), time.perf_counter() - started, cached,
+                          answer.option_scores, answer.stop_reason, prefill)
 
-    def _decode(self, matcher, labels, budget: int, temperature: float, rng) -> tuple[list[int], dict | None, str]:
-        """The sampling loop, after the prompt is evaluated.
 
-        Under a grammar: tokens the grammar forces are taken without sampling and
-        evaluated in one batch; otherwise the token is sampled from the raw logits
-        and the full token mask is computed only if the grammar rejects it. Both are
-        exact: accepting an allowed draw from p is a draw from p restricted to the
-        allowed set (rejection sampling), and the masked redraw covers the rest.
-        """
-        import llama_cpp
+def _load_llama(path: Path, **kwargs):
+    from llama_cpp import Llama
 
-        vocab = llama_cpp.llama_model_get_vocab(self.llm.model)
-        out: list[int] = []
-        text = b""
-        scores = single_option_scores(labels) if self.action_scores and labels else None
-        while len(out) < budget:
-            logits = None
-            if self.action_scores and scores is None and labels and at_action_slot(text.decode(errors="ignore")):
-                logits = self._logits()
-                scores = option_probabilities(logits, self._letter_token_ids(labels))
-            forced = matcher.compute_ff_tokens() if matcher is not None else []
-            if forced:
-                forced = forced[: budget - len(out)]
-                if not matcher.consume_tokens(forced):
-                    raise ModelError(f"llguidance refused its own forced tokens: {matcher.get_error()}")
-                new = forced
-            else:
-                logits = self._logits() if logits is None else logits
-                token = sample_token(logits, temperature, rng)
-                if matcher is not None and matcher.validate_tokens([token]) == 0:
-                    apply_bitmask(logits, matcher.compute_bitmask())
-                    token = sample_token(logits, temperature, rng)
-                if matcher is not None and not matcher.consume_token(token):
-                    raise ModelError(f"llguidance refused token {token}: {matcher.get_error()}")
-                if llama_cpp.llama_vocab_is_eog(vocab, token):
-                    return out, scores, "stop"
-                new = [token]
-            out.extend(new)
-            text += self.llm.detokenize(new)
-            if matcher is not None and matcher.is_stopped():
-                return out, scores, "stop"
-            if matcher is None and answer_finished(text.decode(errors="ignore")):
-                return out, scores, "stop"
-            self.llm.eval(new)
-        return out, scores, "length"
+    try:
+        with _quiet_stderr():
+            return Llama(model_path=str(path), verbose=False, **kwargs)
+    except ValueError as exc:
+        raise ModelError(f"llama.cpp could not load {path}: {exc} (a corrupt or unsupported GGUF?)") from None
 
-    def _complete_gbnf(self, request: CompletionRequest, tokens: list[int], started: float, cached: int,
-                       prefill: float) -> Completion:
-        """llama.cpp's own grammar sampler; the prompt is already evaluated, so
-        create_completion finds it cached and re-evaluates only its last token."""
-        from llama_cpp import LlamaGrammar
 
-        grammar = LlamaGrammar.from_string(render_checked_gbnf(request.constraint, self.grammar_dir), verbose=False)
-        recorder = (_ScoreRecorder(self.llm, len(tokens), self._letter_token_ids(request.option_labels))
-                    if self.action_scores else None)
-        result = self.llm.create_completion(
-            tokens, max_tokens=request.token_budget(len(tokens), self.context_size), temperature=request.temperature, top_k=0, top_p=1.0, min_p=0.0,
-            seed=request.seed, grammar=grammar, repeat_penalty=1.0, logits_processor=[recorder] if recorder else None,
-        )
-        choice = result["choices"][0]
-        usage = result["usage"]
-        return Completion(choice["text"], usage["prompt_tokens"], usage["completion_tokens"],
-                          time.perf_counter() - started, cached, recorder.scores if recorder else None,
-                          "stop" if choice["finish_reason"] == "stop" else "length", prefill)
+class _Source:
+    """The decoding loop's view of a sequence: its logits, and the answer's text
+    decoded piece by piece (each token once)."""
+
+    def __init__(self, sequence, llm):
+        self._sequence, self._llm = sequence, llm
+        self._bytes, self._n = b"", 0
+
+    def logits(self) -> np.ndarray:
+        return self._sequence.logits()
+
+    def feed(self, tokens: list[int]) -> None:
+        if len(tokens) == 1:
+            self._sequence.step(tokens[0])
+        else:  # forced tokens: one batch, as a prompt chunk
+            self._sequence.evaluate(tokens)
+
+    def is_end(self, token: int) -> bool:
+        return self._sequence.is_end(token)
+
+    def text(self, tokens: list[int]) -> str:
+        self._bytes += self._llm.detokenize(tokens[self._n:])
+        self._n = len(tokens)
+        return self._bytes.decode(errors="ignore")
