@@ -6,7 +6,8 @@
 For each level it prints episodes per hour, seconds per step, generated tokens per
 second over the run's wall time, and the floor: the run's uncached prompt tokens
 plus its generated tokens, over the prompt-evaluation rate measured in the same
-run (llama.cpp in-process), as seconds per step. It reports whether every level
+run (llama.cpp in-process), as seconds per step, and the mean number of sequences
+per generation batch of the one llama.cpp context. It reports whether every level
 gave the same answers as the sequential run (and in how many episodes not), and
 ends with one JSON line per level. Further flags go to ``mapgpt-local run``, for
 example ``--backend openai --base-url http://127.0.0.1:8080/v1`` for a server.
@@ -50,6 +51,13 @@ def prompt_rate(agent) -> float | None:
     return sorted(rates)[len(rates) // 2]
 
 
+def mean_batch(agent) -> float | None:
+    """Sequences per generation batch of the in-process llama.cpp context."""
+    context = getattr(getattr(getattr(agent, "backend", None), "sequence", None), "context", None)
+    batches = getattr(context, "batches", None)
+    return round(sum(batches) / len(batches), 2) if batches else None
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=8)
@@ -86,6 +94,7 @@ def main() -> int:
             "floor_seconds_per_step": round((uncached + generated) / rate / steps, 3) if rate else None,
             "prompt_tps": round(rate, 1) if rate else None,
             "cached_prompt_share": round(metrics["cached_prompt_share"], 3),
+            "mean_generation_batch": mean_batch(agents[0]),
             "same_answers_as_sequential": got == reference,
             "differing_episodes": sum(got.get(k) != v for k, v in reference.items()),
         }

@@ -76,6 +76,7 @@ def main() -> int:
     parser.add_argument("--only", default=None,
                         help="comma-joined run names to run and tabulate (default: all), e.g. "
                              + ",".join(run_name(label) for label, _ in GRID + BASELINES))
+    parser.add_argument("--note", default=None, help="a line for the head of the file (how the runs were made)")
     parser.add_argument("--output", type=Path, default=ROOT / "eval" / "results" / "paper_tables.md")
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "paper_tables")
     parser.add_argument("extra", nargs="*", help="run flags after --, e.g. -- --model M.gguf")
@@ -85,7 +86,7 @@ def main() -> int:
     if unknown:
         parser.error(f"--only: unknown run names {', '.join(sorted(unknown))}")
     started = time.time()
-    sections = []
+    sections, run_seconds = [], 0.0
     for task in args.tasks.split(","):
         dirs, labels = [], {}
         chosen = [(label, flags) for label, flags in GRID + BASELINES if args.only is None or run_name(label) in only]
@@ -101,6 +102,7 @@ def main() -> int:
                 return done.returncode
             dirs.append(run_dir)
             labels[run_dir.name] = label
+            run_seconds += json.loads((run_dir / "metrics.json").read_text()).get("wall_seconds", 0.0)
         report = build_report(dirs, samples=2000, seed=0)
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
@@ -122,7 +124,9 @@ def main() -> int:
         f"- command: `python eval/paper_tables.py {shlex.join(sys.argv[1:])}`",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
         f"- code: commit {commit()} of mapgpt-local",
-        f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; {time.time() - started:.0f} s in all",
+        f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; the runs took {run_seconds / 60:.0f} min "
+        f"(their metrics' wall_seconds; this invocation {time.time() - started:.0f} s, finished runs are reused)",
+        *([f"- note: {args.note}"] if args.note else []),
         "- the baselines: random (seeded walk), rule (word overlap, no LLM), oracle (the annotated path)",
         "",
     ]
