@@ -73,6 +73,11 @@ def atomic_write_json(path: Path, obj, **kw) -> None:
     atomic_write_text(path, dump_json(obj, **kw) + "\n")
 
 
+# Settings that joined the run identity later, with the value every run made before
+# them had: such a run resumes (and compares) as a run with that value.
+LEGACY_SETTINGS = {"weight_layout": "repacked"}
+
+
 def read_config(run_dir: Path, *, required: bool = True) -> dict:
     """A run directory's ``config.json`` (its identity); ``{}`` when absent and not
     ``required``; an error naming the file when unreadable."""
@@ -87,7 +92,7 @@ def read_config(run_dir: Path, *, required: bool = True) -> dict:
         raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run") from None
     if not isinstance(config, dict):
         raise RunDirError(f"{path} is not a JSON object")
-    return config
+    return {**LEGACY_SETTINGS, **config}
 
 
 def episode_log_path(output: Path, instr_id: str) -> Path:

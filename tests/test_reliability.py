@@ -389,3 +389,17 @@ def test_a_model_error_in_one_episode_is_recorded(tmp_path):
     agent.backend = RuleBackend()  # fixed: the resume runs the failed episode and clears the record
     assert run(data, load_episodes(data, "demo", "demo")[:3], agent, out, config={}, progress=False)["n"] == 3
     assert not (out / FAILURES).exists()
+
+
+def test_a_run_made_before_the_weight_layout_setting_resumes_as_repacked(tmp_path):
+    from mapgpt_local.cli import main
+
+    out = tmp_path / "run"
+    assert main(["run", "--backend", "rule", "--limit", "2", "--output", str(out), "--quiet"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    assert config["weight_layout"] == "plain"
+    del config["weight_layout"]  # as written before the setting existed
+    (out / "config.json").write_text(json.dumps(config))
+    assert main(["run", "--backend", "rule", "--limit", "2", "--output", str(out), "--quiet"]) == 2
+    assert main(["run", "--backend", "rule", "--limit", "2", "--weight-layout", "repacked", "--output", str(out),
+                 "--quiet"]) == 0
