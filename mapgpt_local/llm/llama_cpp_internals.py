@@ -288,7 +288,7 @@ class Sequence:
         self.held.append(token)
 
     def logits(self) -> np.ndarray:
-        return self._logits.copy()
+        return self._logits  # a fresh array from each evaluation, the caller's to change
 
     @contextlib.contextmanager
     def generating(self):
