@@ -102,7 +102,8 @@ def main() -> int:
                 return done.returncode
             dirs.append(run_dir)
             labels[run_dir.name] = label
-            run_seconds += json.loads((run_dir / "metrics.json").read_text()).get("wall_seconds", 0.0)
+            metrics = json.loads((run_dir / "metrics.json").read_text())
+            run_seconds += metrics.get("llm_calls", 0) * metrics.get("seconds_per_step", 0.0)
         report = build_report(dirs, samples=2000, seed=0)
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
@@ -124,8 +125,8 @@ def main() -> int:
         f"- command: `python eval/paper_tables.py {shlex.join(sys.argv[1:])}`",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
         f"- code: commit {commit()} of mapgpt-local",
-        f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; the runs took {run_seconds / 60:.0f} min "
-        f"(their metrics' wall_seconds; this invocation {time.time() - started:.0f} s, finished runs are reused)",
+        f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}; the MapGPT runs took {run_seconds / 60:.0f} min "
+        f"(model calls x seconds per call; this invocation {time.time() - started:.0f} s, finished runs are reused)",
         *([f"- note: {args.note}"] if args.note else []),
         "- the baselines: random (seeded walk), rule (word overlap, no LLM), oracle (the annotated path)",
         "",
