@@ -73,8 +73,9 @@ def atomic_write_json(path: Path, obj, **kw) -> None:
     atomic_write_text(path, dump_json(obj, **kw) + "\n")
 
 
-# Settings that joined the run identity later, with the value every run made before
-# them had: such a run resumes (and compares) as a run with that value.
+# Settings that joined the `run` command's identity later, with the value every run
+# made before them had: such a run resumes (and compares) as a run with that value.
+# Only identities written by `run` (they all name their backend) get them.
 LEGACY_SETTINGS = {"weight_layout": "repacked"}
 
 
@@ -92,7 +93,7 @@ def read_config(run_dir: Path, *, required: bool = True) -> dict:
         raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run") from None
     if not isinstance(config, dict):
         raise RunDirError(f"{path} is not a JSON object")
-    return {**LEGACY_SETTINGS, **config}
+    return {**LEGACY_SETTINGS, **config} if "backend" in config else config
 
 
 def episode_log_path(output: Path, instr_id: str) -> Path:
