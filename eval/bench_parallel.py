@@ -54,8 +54,7 @@ def prompt_rate(agent) -> float | None:
 def mean_batch(agent) -> float | None:
     """Sequences per generation batch of the in-process llama.cpp context."""
     context = getattr(getattr(getattr(agent, "backend", None), "sequence", None), "context", None)
-    batches = getattr(context, "batches", None)
-    return round(sum(batches) / len(batches), 2) if batches else None
+    return round(context.batched / context.batches, 2) if getattr(context, "batches", 0) else None
 
 
 def main() -> int:

@@ -251,7 +251,7 @@ def test_sequences_in_one_context_answer_as_one_sequence_alone(demo):
         t.join()
     assert [got[i].text for i in range(len(requests))] == [c.text for c in expected]
     assert [got[i].option_scores for i in range(len(requests))] == [c.option_scores for c in expected]
-    assert max(first.sequence.context.batches) > 1  # tokens of several sequences did share a batch
+    assert first.sequence.context.largest_batch > 1  # tokens of several sequences did share a batch
     # a sequence that starts a new prompt takes the task description from another's cache
     assert any(got[i].cached_tokens > 0 for i in range(3, len(requests)))
 

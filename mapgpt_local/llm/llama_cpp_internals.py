@@ -137,7 +137,8 @@ class SequenceContext:
         self._pending: dict[int, tuple[int, int]] = {}
         self._results: dict[int, object] = {}
         self.sequences = [Sequence(self, i) for i in range(n_seq)]
-        self.batches: list[int] = []  # the size of every generation batch (for the benchmark)
+        # generation batches so far, the sequences they held, the largest (for the benchmark)
+        self.batches = self.batched = self.largest_batch = 0
 
     # -- exclusive use of the context ---------------------------------------
     @contextlib.contextmanager
@@ -196,7 +197,9 @@ class SequenceContext:
                     finally:
                         self._cond.acquire()
                         self._busy = False
-                    self.batches.append(len(batch))
+                    self.batches += 1
+                    self.batched += len(batch)
+                    self.largest_batch = max(self.largest_batch, len(batch))
                     self._results.update(results)
                     self._cond.notify_all()
                 else:
