@@ -6,7 +6,10 @@ episodes every run finished, and writes one row per run: NE, OSR, SR, SPL, nDTW,
 backtracking ratio, correction rate, tokens in/out per step, seconds per step and
 parse failures, with the settings that differ between the runs as columns.
 
-Intervals are 95% percentile bootstraps over episodes (seeded). When runs share
+Intervals are 95% percentile bootstraps over episodes (seeded). Every row and every
+difference uses the same resamples of the common episodes, drawn from the seed and
+their number only, so a run's interval does not move with the other runs in the
+report (and paired comparisons use common random numbers). When runs share
 episodes, each run after the first gets the paired difference to the first run
 (per episode, then averaged) and its interval: a difference whose interval
 excludes 0 is significant at that level.
@@ -56,12 +59,18 @@ class Run:
         return cls(path, config, rows, path.name)
 
 
-def bootstrap_interval(values: np.ndarray, rng: np.random.Generator, samples: int) -> tuple[float, float]:
-    """95% percentile interval of the mean of ``values`` over episode resamples."""
+def resample_indices(n: int, samples: int, seed: int) -> np.ndarray:
+    """``samples`` bootstrap resamples of ``n`` episodes (rows of indices), from the seed alone."""
+    return np.random.default_rng(seed).integers(0, n, size=(samples, n)) if n else np.zeros((samples, 0), int)
+
+
+def bootstrap_interval(values: np.ndarray, resamples: np.ndarray) -> tuple[float, float]:
+    """95% percentile interval of the mean of ``values`` over the episode ``resamples``."""
     if len(values) == 0:
         return (0.0, 0.0)
-    idx = rng.integers(0, len(values), size=(samples, len(values)))
-    means = values[idx].mean(axis=1)
+    if resamples.shape[1] != len(values):
+        raise ValueError(f"resamples are of {resamples.shape[1]} episodes, values of {len(values)}")
+    means = values[resamples].mean(axis=1)
     low, high = np.percentile(means, [2.5, 97.5])
     return float(low), float(high)
 
@@ -104,7 +113,7 @@ def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) ->
                             f"(finished: {', '.join(f'{k} {v}' for k, v in sizes.items())})")
     keys = sorted({k for r in runs for k in r.config} - QUIET_KEYS)
     report.differing = [k for k in keys if len({json.dumps(r.config.get(k), sort_keys=True) for r in runs}) > 1]
-    rng = np.random.default_rng(seed)
+    resamples = resample_indices(len(common), samples, seed)
     base_values = None
     for i, run in enumerate(runs):
         scored = [run.rows[e]["scores"] for e in common]
@@ -115,14 +124,14 @@ def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) ->
         row.update(agent_figures([run.rows[e] for e in common]))
         values = {k: np.array([100.0 * float(s[k]) for s in scored]) for k in INTERVAL_KEYS}
         for k in INTERVAL_KEYS:
-            row[f"{k}_ci_low"], row[f"{k}_ci_high"] = bootstrap_interval(values[k], rng, samples)
+            row[f"{k}_ci_low"], row[f"{k}_ci_high"] = bootstrap_interval(values[k], resamples)
         if i == 0:
             base_values = values
         else:
             for k in INTERVAL_KEYS:
                 diff = values[k] - base_values[k]
                 row[f"{k}_diff"] = float(diff.mean())
-                row[f"{k}_diff_ci_low"], row[f"{k}_diff_ci_high"] = bootstrap_interval(diff, rng, samples)
+                row[f"{k}_diff_ci_low"], row[f"{k}_diff_ci_high"] = bootstrap_interval(diff, resamples)
         report.rows.append(row)
     if len(runs) > 1:
         report.notes.append(f"differences are paired, per episode, against {runs[0].label}; "

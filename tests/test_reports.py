@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from mapgpt_local.cli import main
-from mapgpt_local.report import bootstrap_interval, build_report, render_markdown
+from mapgpt_local.report import bootstrap_interval, build_report, render_markdown, resample_indices
 
 
 def run_cli(*args):
@@ -37,10 +37,24 @@ def runs(tmp_path_factory):
 
 def test_bootstrap_interval_is_seeded_and_sane():
     values = np.array([0.0, 100.0] * 50)
-    a = bootstrap_interval(values, np.random.default_rng(1), 2000)
-    b = bootstrap_interval(values, np.random.default_rng(1), 2000)
+    a = bootstrap_interval(values, resample_indices(100, 2000, 1))
+    b = bootstrap_interval(values, resample_indices(100, 2000, 1))
     assert a == b and a[0] < 50 < a[1] and 35 < a[0] and a[1] < 65  # mean 50, sd of the mean 5
-    assert bootstrap_interval(np.full(10, 100.0), np.random.default_rng(0), 500) == (100.0, 100.0)
+    spread = np.linspace(0.0, 100.0, 100)
+    assert bootstrap_interval(spread, resample_indices(100, 2000, 2)) != bootstrap_interval(
+        spread, resample_indices(100, 2000, 1))  # the seed matters
+    assert bootstrap_interval(np.full(10, 100.0), resample_indices(10, 500, 0)) == (100.0, 100.0)
+    with pytest.raises(ValueError, match="resamples are of 10 episodes, values of 100"):
+        bootstrap_interval(values, resample_indices(10, 500, 0))
+
+
+def test_a_runs_interval_does_not_depend_on_the_other_runs_in_the_report(runs):
+    keys = ("sr_ci_low", "sr_ci_high", "spl_ci_low", "spl_ci_high", "osr_ci_low", "osr_ci_high")
+    alone = build_report([runs["random"]], samples=500, seed=3).rows[0]
+    for others in ([runs["oracle"]], [runs["oracle"], runs["rule"]]):
+        row = build_report([*others, runs["random"]], samples=500, seed=3).rows[-1]
+        assert {k: row[k] for k in keys} == {k: alone[k] for k in keys}
+    assert alone["sr_ci_low"] < alone["sr_ci_high"]  # not a degenerate interval that is equal anyway
 
 
 def test_report_side_by_side_with_intervals_and_paired_differences(runs):
