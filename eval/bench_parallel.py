@@ -7,7 +7,8 @@ For each level it prints episodes per hour, seconds per step, generated tokens p
 second over the run's wall time, and the floor: the run's uncached prompt tokens
 plus its generated tokens, over the prompt-evaluation rate measured in the same
 run (llama.cpp in-process), as seconds per step, and the mean number of sequences
-per generation batch of the one llama.cpp context. It reports whether every level
+per generation batch of the one llama.cpp context and the share of the wall time
+spent inside ``llama_decode``. It reports whether every level
 gave the same answers as the sequential run (and in how many episodes not), and
 ends with one JSON line per level. Further flags go to ``mapgpt-local run``, for
 example ``--backend openai --base-url http://127.0.0.1:8080/v1`` for a server.
@@ -51,10 +52,19 @@ def prompt_rate(agent) -> float | None:
     return sorted(rates)[len(rates) // 2]
 
 
+def llama_context(agent):
+    """The in-process llama.cpp context of the agent's backend, or None."""
+    return getattr(getattr(getattr(agent, "backend", None), "sequence", None), "context", None)
+
+
 def mean_batch(agent) -> float | None:
     """Sequences per generation batch of the in-process llama.cpp context."""
-    context = getattr(getattr(getattr(agent, "backend", None), "sequence", None), "context", None)
+    context = llama_context(agent)
     return round(context.batched / context.batches, 2) if getattr(context, "batches", 0) else None
+
+
+def decode_seconds(agent) -> float | None:
+    return getattr(llama_context(agent), "decode_seconds", None)
 
 
 def main() -> int:
@@ -75,6 +85,7 @@ def main() -> int:
         agents, summarize = build_agents(args, data)
         if rate is None:
             rate = prompt_rate(agents[0])
+        decoded_before = decode_seconds(agents[0])
         with tempfile.TemporaryDirectory() as tmp:
             started = time.perf_counter()
             metrics = run(data, episodes, agents, Path(tmp), config={"bench": level}, progress=False,
@@ -94,6 +105,8 @@ def main() -> int:
             "prompt_tps": round(rate, 1) if rate else None,
             "cached_prompt_share": round(metrics["cached_prompt_share"], 3),
             "mean_generation_batch": mean_batch(agents[0]),
+            "decode_share": (round((decode_seconds(agents[0]) - decoded_before) / wall, 3)
+                             if decoded_before is not None else None),
             "same_answers_as_sequential": got == reference,
             "differing_episodes": sum(got.get(k) != v for k, v in reference.items()),
         }

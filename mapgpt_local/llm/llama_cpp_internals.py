@@ -137,8 +137,10 @@ class SequenceContext:
         self._pending: dict[int, tuple[int, int]] = {}
         self._results: dict[int, object] = {}
         self.sequences = [Sequence(self, i) for i in range(n_seq)]
-        # generation batches so far, the sequences they held, the largest (for the benchmark)
+        # for the benchmark: generation batches so far, the sequences they held, the
+        # largest; and the seconds spent inside llama_decode
         self.batches = self.batched = self.largest_batch = 0
+        self.decode_seconds = 0.0
 
     # -- exclusive use of the context ---------------------------------------
     @contextlib.contextmanager
@@ -167,7 +169,9 @@ class SequenceContext:
                 batch.seq_id[n][0], batch.logits[n] = seq, i == len(tokens) - 1
                 n += 1
         batch.n_tokens = n
+        started = time.perf_counter()
         status = llama_cpp.llama_decode(self.ctx, batch)
+        self.decode_seconds += time.perf_counter() - started
         if status != 0:
             raise ModelError(f"llama.cpp could not evaluate a batch of {n} tokens (llama_decode: {status})")
         out, row = [], -1
