@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import math
 import sys
 import time
@@ -51,27 +52,8 @@ def add_data_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--data-dir", type=Path, default=None, help="data directory (default: $MAPGPT_DATA, else the embedded demo)")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="mapgpt-local", description="MapGPT vision-and-language navigation with local models.")
-    sub = parser.add_subparsers(dest="command")
-
-    run = sub.add_parser("run", help="run an agent over episodes and score it")
-    add_data_args(run)
-    run.add_argument("--agent", default="mapgpt", choices=["mapgpt", "oracle", "shortest", "random"])
-    run.add_argument("--sample", type=POSITIVE, default=None, help="N seeded-random episodes")
-    run.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
-    run.add_argument("--seed", type=SEED, default=0)
-    run.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
-    run.add_argument("--shard", type=shard_spec, default=None, metavar="I/K",
-                     help="run the I-th of K parts of the selected episodes (by episode id; combine with merge)")
-    run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
-    run.add_argument("--max-actions", type=POSITIVE, default=15)
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
-    run.add_argument("--parallel", type=bounded(int, 1, 64), default=1, metavar="N",
-                     help="episodes in flight at once (results do not depend on it)")
-    run.add_argument("--fail-fast", action="store_true",
-                     help="stop at the first episode that fails (default: record it in failures.jsonl and go on)")
-    g = run.add_argument_group("MapGPT agent")
+def add_agent_args(g) -> None:
+    """The MapGPT agent's settings: shared by run and make-data, so training prompts are the run's."""
     g.add_argument("--backend", default="llama-cpp", choices=["llama-cpp", "transformers", "openai", "scripted", "rule"])
     g.add_argument("--model", default=None, help="registry name or path (default: the registry's default for the backend)")
     g.add_argument("--script", type=Path, default=None, help="answers for --backend scripted (JSON list, or object of lists by episode id)")
@@ -103,9 +85,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="llama.cpp text models: plain (answers independent of --parallel) or llama.cpp's CPU repacking "
                         "(faster prompts on some CPUs; --parallel 1 only)")
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
+    g.add_argument("--lora", type=Path, default=None,
+                   help="a LoRA adapter: its GGUF for llama-cpp, its peft folder for transformers (see train, export-lora)")
     g.add_argument("--mmproj", type=Path, default=None, help="multimodal projector GGUF (llama.cpp, one-stage)")
     g.add_argument("--chat-format", default=None, help="override the registry's chat_format (e.g. llava-1-5 with --mmproj)")
-    g = run.add_argument_group("--backend openai (any OpenAI-compatible server)")
+
+
+def add_server_args(g) -> None:
     g.add_argument("--base-url", default=None, help="the server's API root, e.g. http://127.0.0.1:8080/v1")
     g.add_argument("--api-key", default=None, help="bearer token (default: $OPENAI_API_KEY); never written to the run")
     g.add_argument("--server-dialect", default="auto",
@@ -115,6 +101,80 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--request-timeout", type=bounded(float, 1.0), default=300.0, help="seconds per request")
     g.add_argument("--retries", type=bounded(int, 0, 20), default=4,
                    help="retries on connection errors, timeouts, 429 and 5xx (backoff 0.5 s doubling)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="mapgpt-local", description="MapGPT vision-and-language navigation with local models.")
+    sub = parser.add_subparsers(dest="command")
+
+    run = sub.add_parser("run", help="run an agent over episodes and score it")
+    add_data_args(run)
+    run.add_argument("--agent", default="mapgpt", choices=["mapgpt", "oracle", "shortest", "random"])
+    run.add_argument("--sample", type=POSITIVE, default=None, help="N seeded-random episodes")
+    run.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
+    run.add_argument("--seed", type=SEED, default=0)
+    run.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
+    run.add_argument("--shard", type=shard_spec, default=None, metavar="I/K",
+                     help="run the I-th of K parts of the selected episodes (by episode id; combine with merge)")
+    run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
+    run.add_argument("--max-actions", type=POSITIVE, default=15)
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("--parallel", type=bounded(int, 1, 64), default=1, metavar="N",
+                     help="episodes in flight at once (results do not depend on it)")
+    run.add_argument("--fail-fast", action="store_true",
+                     help="stop at the first episode that fails (default: record it in failures.jsonl and go on)")
+    add_agent_args(run.add_argument_group("MapGPT agent"))
+    add_server_args(run.add_argument_group("--backend openai (any OpenAI-compatible server)"))
+
+    make = sub.add_parser("make-data", help="training data: the prompts run sends in the states episodes visit, "
+                                            "with the expert's answers (JSONL)")
+    add_data_args(make)
+    make.set_defaults(agent="mapgpt", parallel=1)
+    make.add_argument("--sample", type=POSITIVE, default=None, help="N seeded-random episodes")
+    make.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
+    make.add_argument("--seed", type=SEED, default=0)
+    make.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
+    make.add_argument("--output", type=Path, required=True, help="folder for train.jsonl, heldout.jsonl, summary.json")
+    make.add_argument("--variants", default="map,no-map",
+                      help="prompt variants, comma-joined: map, no-map, no-planning (the first decides the states)")
+    make.add_argument("--detour", type=bounded(float, 0.0, 1.0), default=0.2,
+                      help="chance a step executes a seeded non-expert move (off-path states; labels stay the expert's)")
+    make.add_argument("--student", action="store_true",
+                      help="DAgger: the backend's model (with --lora) acts when the expert does not (see --beta)")
+    make.add_argument("--beta", type=bounded(float, 0.0, 1.0), default=0.5, help="with --student: the chance the expert acts")
+    make.add_argument("--holdout-scans", type=bounded(int, 0), default=0,
+                      help="K seeded scans whose states go to heldout.jsonl (validation) instead of train.jsonl")
+    make.add_argument("--max-actions", type=POSITIVE, default=15)
+    make.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_agent_args(make.add_argument_group("MapGPT agent (as run; the backend's model sizes the prompts)"))
+    add_server_args(make.add_argument_group("--backend openai"))
+
+    tr = sub.add_parser("train", help="LoRA-train a navigator on make-data rows (transformers + peft, CPU; resumable)")
+    tr.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
+    tr.add_argument("--output", type=Path, required=True, help="training folder (resumed when it holds a checkpoint)")
+    tr.add_argument("--model", default=None, help="transformers registry name or path (default: gemma3-270m-hf, from the GGUF)")
+    tr.add_argument("--variant", default="map", help="the make-data variant to train on (map, no-map, no-planning)")
+    tr.add_argument("--steps", type=POSITIVE, default=100, help="optimizer steps in all (pieces included)")
+    tr.add_argument("--batch", type=POSITIVE, default=8, help="rows per optimizer step (gradients accumulated)")
+    tr.add_argument("--lr", type=bounded(float, 1e-7, 1.0), default=2e-4)
+    tr.add_argument("--rank", type=POSITIVE, default=8, help="LoRA rank")
+    tr.add_argument("--alpha", type=POSITIVE, default=16, help="LoRA alpha (scale alpha/rank)")
+    tr.add_argument("--precision", default="float32", choices=["float32", "bfloat16"], help="bfloat16: CPU autocast")
+    tr.add_argument("--max-rows", type=POSITIVE, default=None, help="train on the first N rows (by id) only")
+    tr.add_argument("--seed", type=SEED, default=0)
+    tr.add_argument("--checkpoint-every", type=POSITIVE, default=25, help="steps between checkpoints (and validations)")
+    tr.add_argument("--val-rows", type=bounded(int, 0), default=16, help="held-out rows for the validation loss")
+    tr.add_argument("--time-budget", type=bounded(float, 0.1), default=None, metavar="MIN",
+                    help="stop after a checkpoint once this many minutes have passed (rerun to resume)")
+    tr.add_argument("--stop-at", type=POSITIVE, default=None, help="end this piece after step N (rerun to resume)")
+    tr.add_argument("--threads", type=POSITIVE, default=None, help="torch threads (default: all cores)")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    ex = sub.add_parser("export-lora", help="a trained adapter (peft folder) as a llama.cpp LoRA GGUF for run --lora")
+    ex.add_argument("adapter", type=Path, help="the peft adapter folder (train writes <output>/adapter)")
+    ex.add_argument("--base", default=None, help="the llama-cpp model it was trained on: registry name or GGUF path "
+                                                 "(default: the llama-cpp default model)")
+    ex.add_argument("--output", type=Path, required=True, help="the LoRA GGUF to write")
 
     views = sub.add_parser("views", help="render the 36 views of every viewpoint from Matterport3D skyboxes (one-stage images)")
     views.add_argument("--data-dir", type=Path, default=None,
@@ -221,6 +281,90 @@ def cmd_run(args) -> int:
                   max_actions=args.max_actions, progress=not args.quiet, summarize=summarize, fail_fast=args.fail_fast)
     print(f"metrics ({output / 'metrics.json'}):")
     print_metrics(metrics)
+    return 0
+
+
+def cmd_make_data(args) -> int:
+    import dataclasses
+
+    from .data import DataDir, default_data_dir
+    from .data.sampling import select_episodes
+    from .factory import build_agent, build_backend
+    from .identity import run_identity
+    from .navigator.make_data import make_data, variant_settings
+    from .navigator.teacher import TeacherBackend
+
+    data = DataDir(args.data_dir or default_data_dir())
+    split = args.split or ("demo" if args.dataset == "demo" else "train")
+    if "val_unseen" in split.split(","):
+        raise MapGPTError("make-data reads training splits only: val_unseen judges the trained model")
+    variants = [v.strip() for v in args.variants.split(",") if v.strip()]
+    if not variants:
+        raise MapGPTError("--variants names no variant")
+    episodes = select_episodes(data, args.dataset, split, sample=args.sample, per_scene=args.per_scene,
+                               seed=args.seed, limit=args.limit)
+    sizer = build_backend(args)
+    by_id = {ep.id: ep for ep in episodes}
+
+    def teacher():
+        return TeacherBackend(data.graphs, by_id, sizer, response_format=args.response_format,
+                              thought_chars=args.thought_chars, planning_chars=args.planning_chars,
+                              detour=args.detour, student=sizer if args.student else None, beta=args.beta,
+                              seed=args.seed)
+
+    def build(variant, backend):
+        agent, _ = build_agent(args, data, backend=backend)
+        agent.config = dataclasses.replace(agent.config, prompt=variant_settings(agent.config.prompt, variant))
+        backend.planning = agent.config.prompt.use_planning
+        backend.use_map = agent.config.prompt.use_map
+        return agent
+
+    settings = run_identity(args, data, split, None)
+    settings["context_size"] = sizer.context_size
+    print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); variants {', '.join(variants)}; "
+          f"output {args.output}", file=sys.stderr)
+    summary = make_data(data, episodes, build, teacher, args.output, variants=variants, holdout=args.holdout_scans,
+                        seed=args.seed, max_actions=args.max_actions, settings=settings, progress=not args.quiet)
+    print(f"rows: {summary['rows']}; executed: {summary['executed']}; tokens: {summary['tokens']} "
+          f"({args.output / 'summary.json'})")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .llm import hf
+    from .llm.registry import ModelRegistry
+    from .navigator import train as training
+
+    spec = ModelRegistry.load().resolve(args.model, backend="transformers")
+    data = args.data / "train.jsonl" if args.data.is_dir() else args.data
+    heldout = data.parent / "heldout.jsonl"
+    heldout = heldout if heldout.is_file() and heldout.stat().st_size and args.val_rows else None
+    path = spec.locate()
+    settings = training.settings_for(data, path, variant=args.variant, seed=args.seed, steps=args.steps,
+                                     batch=args.batch, lr=args.lr, rank=args.rank, alpha=args.alpha,
+                                     precision=args.precision, max_rows=args.max_rows)
+    training.check_settings(args.output, settings)  # a mismatch is refused before the model loads
+    training.set_threads(args.threads)
+    model, engine = hf.load_for_training(spec)
+    summary = training.train(settings, model, engine, args.output, heldout=heldout, val_rows=args.val_rows,
+                             checkpoint_every=args.checkpoint_every,
+                             time_budget=args.time_budget * 60 if args.time_budget else None,
+                             stop_at=args.stop_at, progress=not args.quiet)
+    print(json.dumps(summary, indent=2))
+    if summary["step"] < summary["steps"]:
+        print(f"stopped at step {summary['step']} of {summary['steps']} ({summary['stopped']}): "
+              "rerun the same command to resume", file=sys.stderr)
+    return 0
+
+
+def cmd_export_lora(args) -> int:
+    from .identity import file_digest
+    from .llm.registry import ModelRegistry
+    from .navigator.lora_gguf import export_lora
+
+    base = ModelRegistry.load().resolve(args.base, backend="llama-cpp").locate()
+    out = export_lora(args.adapter, base, args.output)
+    print(f"{out} ({out.stat().st_size / 1e6:.1f} MB, sha256 {file_digest(out)[:16]}...) for {base}")
     return 0
 
 
@@ -353,7 +497,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         args = parser.parse_args(["run", *argv])
     try:
-        commands = {"run": cmd_run, "views": cmd_views, "caption": cmd_caption, "score": cmd_score, "merge": cmd_merge, "report": cmd_report, "plot": cmd_plot,
+        commands = {"run": cmd_run, "make-data": cmd_make_data, "train": cmd_train, "export-lora": cmd_export_lora, "views": cmd_views, "caption": cmd_caption, "score": cmd_score, "merge": cmd_merge, "report": cmd_report, "plot": cmd_plot,
                     "view": cmd_view, "replay": cmd_replay, "models": cmd_models}
         return commands[args.command](args)
     except MapGPTError as exc:

@@ -63,6 +63,9 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["captions_file"] = file_digest(captions) if Path(captions).is_file() else None
         config["model_path"], config["model_digest"] = _resolved_model(args)
         config["mmproj_digest"] = file_digest(args.mmproj) if args.mmproj else None
+        lora = getattr(args, "lora", None)
+        config["lora_digest"] = (file_digest(lora) if Path(lora).is_file() else
+                                 hashlib.sha256(json.dumps(folder_digests(lora)).encode()).hexdigest()) if lora else None
         config["script_digest"] = file_digest(args.script) if args.script else None
         if agent is not None:
             config["context_size"] = agent.backend.context_size

@@ -17,6 +17,7 @@ class OfferedOption:
     kind: str  # stop, move or global
     text: str
     place: int | None = None
+    viewpoint: str | None = None  # where it leads (None for stop)
 
 
 @dataclass(frozen=True)
@@ -28,6 +29,8 @@ class StepView:
     instruction: str
     options: tuple[OfferedOption, ...]
     visited_places: tuple[int, ...] = ()
+    scan: str = ""
+    viewpoint: str = ""  # where the agent stands
 
 
 @dataclass(frozen=True)

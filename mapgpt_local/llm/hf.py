@@ -288,12 +288,41 @@ class TransformersEngine:
         return ids, 0
 
 
-def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False) -> LocalBackend:
+def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, lora: Path | None = None) -> LocalBackend:
+    """``lora``: a peft adapter folder, applied with peft (and merged: same answers, no extra cost)."""
     path = spec.locate()
     model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
+    if lora is not None:
+        model = with_adapter(model, Path(lora))
     ctx = n_ctx or spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
     engine = TransformersEngine(model, tokenizer, processor, spec.name, ctx, grammar_dir)
     return LocalBackend(engine, engine.sequence, action_scores)
+
+
+def with_adapter(model, folder: Path):
+    """``model`` with the peft LoRA adapter in ``folder`` merged into its weights."""
+    if not (folder / "adapter_config.json").is_file():
+        raise ModelError(f"{folder} is not a peft adapter folder (no adapter_config.json); the llama.cpp backend "
+                         "takes the adapter's GGUF instead")
+    try:
+        from peft import PeftModel
+    except ImportError:
+        raise ModelError("a LoRA adapter in the transformers backend needs peft (the [train] extra)") from None
+    try:
+        merged = PeftModel.from_pretrained(model, str(folder)).merge_and_unload()
+    except (ValueError, KeyError, RuntimeError) as exc:
+        raise ModelError(f"peft could not apply the adapter {folder} to this model: {exc}") from None
+    merged.eval()
+    return merged
+
+
+def load_for_training(spec: ModelSpec):
+    """(the base causal LM in train mode, its engine): the engine renders and
+    tokenizes prompts exactly as this backend's run does."""
+    path = spec.locate()
+    model, tokenizer, _ = load_model(path, spec.gguf, images=False)
+    ctx = spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
+    return model, TransformersEngine(model, tokenizer, None, spec.name, ctx)
 
 
 _BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")

@@ -263,8 +263,10 @@ class MapGPTAgent:
             step=StepView(
                 episode_id=st.episode.id,
                 instruction=st.episode.instruction,
-                options=tuple(OfferedOption(o.label, o.kind, o.text, o.place) for o in options),
+                options=tuple(OfferedOption(o.label, o.kind, o.text, o.place, o.viewpoint) for o in options),
                 visited_places=tuple(st.tmap.trajectory),
+                scan=st.episode.scan,
+                viewpoint=st.tmap.viewpoints[st.tmap.current],
             ),
         )
 

@@ -102,3 +102,33 @@ class Weights:
         import llama_cpp
 
         return bool(llama_cpp.llama_vocab_is_eog(self.vocab, token))
+
+    def lora(self, path: Path):
+        """A LoRA adapter GGUF for these weights (freed with the model)."""
+        import llama_cpp
+
+        if not Path(path).is_file():
+            raise ModelError(f"LoRA adapter {path} does not exist")
+        with quiet_stderr():
+            adapter = llama_cpp.llama_adapter_lora_init(self.model, str(path).encode())
+        if not adapter:
+            raise ModelError(f"llama.cpp could not load the LoRA adapter {path} for this model "
+                             "(another architecture, or tensors that do not fit it?)")
+        return adapter
+
+
+def set_lora(ctx, adapter, scale: float = 1.0) -> None:
+    """Apply ``adapter`` to every sequence of context ``ctx``."""
+    import ctypes
+
+    import llama_cpp
+
+    with quiet_stderr():
+        if hasattr(llama_cpp, "llama_set_adapters_lora"):
+            adapters = (llama_cpp.llama_adapter_lora_p_ctypes * 1)(adapter)
+            scales = (ctypes.c_float * 1)(scale)
+            failed = llama_cpp.llama_set_adapters_lora(ctx, adapters, 1, scales)
+        else:  # the name before llama.cpp took several adapters at once
+            failed = llama_cpp.llama_set_adapter_lora(ctx, adapter, scale)
+    if failed:
+        raise ModelError("llama.cpp refused to apply the LoRA adapter to the context")

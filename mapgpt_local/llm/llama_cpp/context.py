@@ -17,7 +17,7 @@ from typing import Callable
 import numpy as np
 
 from ...errors import ModelError
-from .capi import Weights, quiet_stderr
+from .capi import Weights, quiet_stderr, set_lora
 
 class SequenceContext:
     """One llama.cpp context with ``n_seq`` sequences of ``n_ctx`` positions each
@@ -29,7 +29,7 @@ class SequenceContext:
     """
 
     def __init__(self, weights: Weights, n_seq: int, n_ctx: int, threads: int, n_batch: int = 64,
-                 gather_seconds: float = 0.005):
+                 gather_seconds: float = 0.005, lora=None):
         import llama_cpp
 
         self.weights, self.n_seq, self.n_ctx, self.gather_seconds = weights, n_seq, n_ctx, gather_seconds
@@ -45,6 +45,8 @@ class SequenceContext:
             self.ctx = llama_cpp.llama_init_from_model(weights.model, params)
         if not self.ctx:
             raise ModelError(f"llama.cpp could not make a context of {n_seq} x {n_ctx} positions")
+        if lora is not None:
+            set_lora(self.ctx, lora)
         self.memory = llama_cpp.llama_get_memory(self.ctx)
         self.n_batch = n_batch
         self._batch = llama_cpp.llama_batch_init(n_batch, 0, 1)

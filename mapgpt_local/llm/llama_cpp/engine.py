@@ -180,9 +180,11 @@ class LlamaCppEngine:
 
 
 def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance", grammar_dir=None,
-         action_scores=False, mmproj=None, sequences: int = 1, weight_layout: str = "plain") -> LocalBackend:
+         action_scores=False, mmproj=None, sequences: int = 1, weight_layout: str = "plain",
+         lora: Path | None = None) -> LocalBackend:
     """The backend on the first sequence; ``siblings()`` gives the other ``sequences``
-    (text prompts only: a multimodal model holds one)."""
+    (text prompts only: a multimodal model holds one). ``lora``: a LoRA adapter GGUF
+    applied to every sequence."""
     try:
         import llama_cpp
     except ImportError:
@@ -198,7 +200,8 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
     if projector is not None:
         check_gguf(projector)
         handler = mtmd.vision_chat_handler(spec.chat_format, projector)
-        llm = _load_llama(path, n_ctx=n_ctx, n_threads=threads, seed=seed, chat_handler=handler)
+        extra = {"lora_path": str(lora)} if lora else {}
+        llm = _load_llama(path, n_ctx=n_ctx, n_threads=threads, seed=seed, chat_handler=handler, **extra)
         engine = LlamaCppEngine(llm, Vocabulary.of(llm), [LlamaObjectSequence(llm)], **settings)
         mtmd.load_projector(handler, llm, projector, path)
         # Free the projector while Python can still run the handler's cleanup;
@@ -207,7 +210,7 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
         return LocalBackend(engine, engine.held_sequences[0], action_scores)
     llm = _load_llama(path, vocab_only=True)
     weights = Weights(path, repacked=weight_layout == "repacked")
-    context = SequenceContext(weights, sequences, n_ctx, threads)
+    context = SequenceContext(weights, sequences, n_ctx, threads, lora=weights.lora(lora) if lora else None)
     engine = LlamaCppEngine(llm, weights.vocabulary, list(context.sequences), weights=weights, context=context,
                             **settings)
     engine.chat_prompt("system", "user")  # a broken chat template fails here, not in the first episode

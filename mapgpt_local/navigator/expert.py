@@ -1,0 +1,139 @@
+"""The expert's answer at a state: the option next on the shortest path to the goal,
+the geodesic distance left, and short texts built from the true state.
+
+Pure functions of the graph, the episode and the offered options, so a label can be
+checked by hand: ``Thought`` says which part of the instruction is done and which
+comes next (the instruction cut into clauses, aligned with progress by distance),
+``New Planning`` names the chosen place with its direction and observation.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import unicodedata
+from dataclasses import dataclass
+from typing import Sequence
+
+from ..data.episodes import Episode
+from ..llm.base import OfferedOption
+from ..sim.graph import NavGraph
+
+_CLAUSE_BREAK = re.compile(r"[.;!?]+|,\s*(?:and\s+)?then\b|\s+and\s+then\b|,\s+and\s+(?=[a-z]+\b)", re.IGNORECASE)
+# the answer grammars admit printable ASCII only, the JSON schema no '"' or '\'
+_UNSAFE = re.compile(r'[^ !#-\[\]-~]')
+
+
+@dataclass(frozen=True)
+class ExpertAnswer:
+    action: str
+    distance: float
+    thought: str
+    planning: str
+
+
+def plain_text(text: str) -> str:
+    """``text`` in the characters every answer grammar admits (accents folded, quotes
+    and backslashes replaced, whitespace collapsed)."""
+    folded = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode()
+    folded = folded.replace('"', "'").replace("\\", "/")
+    return re.sub(r"\s+", " ", _UNSAFE.sub(" ", folded)).strip()
+
+
+def instruction_clauses(instruction: str) -> list[str]:
+    """The instruction's commands in order: cut at sentence ends, ``then`` and ``, and``."""
+    parts = [plain_text(p).strip(" ,") for p in _CLAUSE_BREAK.split(instruction)]
+    parts = [p for p in parts if p]
+    return parts or [plain_text(instruction) or "follow the instruction"]
+
+
+def clauses_done(n_clauses: int, progress: float) -> int:
+    """How many of ``n_clauses`` commands are done when ``progress`` (0..1) of the way is."""
+    return min(n_clauses, max(0, math.floor(progress * n_clauses + 1e-9)))
+
+
+def progress_along(graph: NavGraph, episode: Episode, viewpoint: str) -> float:
+    """The share of the start-to-goal distance already covered, from ``viewpoint`` (0..1)."""
+    total = graph.distance(episode.start, episode.goal)
+    if total <= 0:
+        return 1.0
+    return min(1.0, max(0.0, 1.0 - graph.distance(viewpoint, episode.goal) / total))
+
+
+def option_cost(graph: NavGraph, here: str, goal: str, option: OfferedOption) -> float:
+    """Metres to the goal through ``option``: its hop (a neighbour's edge, a global
+    move's shortest route) and the geodesic rest."""
+    if option.kind == "stop":
+        return graph.distance(here, goal)
+    hop = graph.edge_length(here, option.viewpoint) if option.kind == "move" else graph.distance(here, option.viewpoint)
+    return hop + graph.distance(option.viewpoint, goal)
+
+
+def expert_option(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption]) -> OfferedOption:
+    """Stop at the goal; elsewhere (or while stop is not offered) the option whose
+    viewpoint is next on a shortest path to the goal (moves before global moves, then
+    option order, on ties)."""
+    goal = episode.goal
+    if here == goal:
+        stop = next((o for o in options if o.kind == "stop"), None)
+        if stop is not None:
+            return stop
+    movable = [o for o in options if o.kind != "stop"]
+    if not movable:
+        return options[0]
+    return min(movable, key=lambda o: (round(option_cost(graph, here, goal, o), 6), o.kind != "move"))
+
+
+_DIRECTION = re.compile(r"^(go up to|go down to|turn left to|turn right to|turn around to|go forward to|move back to)\b")
+
+
+def planned_move(option: OfferedOption, use_map: bool) -> str:
+    """``turn left to Place 4`` with the map; the option's direction and observation without it."""
+    text = plain_text(option.text)
+    direction = _DIRECTION.match(text)
+    if use_map and option.place is not None and direction:
+        return f"{direction.group(1)} Place {option.place}"
+    return text
+
+
+def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption],
+                  chosen: OfferedOption | None = None, *, use_map: bool = True, thought_chars: int = 1000,
+                  planning_chars: int = 600) -> ExpertAnswer:
+    """The answer at ``here``; ``chosen`` (default: the expert's option) is the option
+    the texts argue for, so a deliberate detour can be written in the same voice."""
+    chosen = chosen or expert_option(graph, episode, here, options)
+    clauses = instruction_clauses(episode.instruction)
+    done = clauses_done(len(clauses), progress_along(graph, episode, here))
+    distance = graph.distance(here, episode.goal)
+    progress = ("I have just started, nothing of the instruction is done yet." if done == 0
+                else f"Done so far: '{clauses[done - 1]}'.")
+    if chosen.kind == "stop":
+        thought = f"{progress} I have followed the whole instruction and reached the destination, so I stop here."
+        planning = "I am at the destination: stop."
+    else:
+        move = plain_text(chosen.text)
+        if here == episode.goal:
+            thought = f"{progress} I am at the destination, but stop is not offered yet, so I {move} and come back."
+            planning = f"{planned_move(chosen, use_map)}, then come back here and stop."
+        else:
+            upcoming = clauses[done] if done < len(clauses) else "reach the destination and stop"
+            thought = f"{progress} Next: '{upcoming}'. So I {move}."
+            later = clauses[done + 1] if done + 1 < len(clauses) else "stop at the destination"
+            planning = f"{planned_move(chosen, use_map)}, then '{later}'."
+    return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())
+
+
+def render_answer(answer: ExpertAnswer, *, response_format: str = "text", planning: bool = True) -> str:
+    """The answer as the run's grammars spell it (``grammars/answer.gbnf`` and the JSON schema)."""
+    if response_format == "json":
+        fields = {"Thought": answer.thought}
+        if planning:
+            fields["New Planning"] = answer.planning
+        fields["Action"] = answer.action
+        return json.dumps(fields)
+    lines = [f"Thought: {answer.thought}", f"Distance: {answer.distance:.1f} m"]
+    if planning:
+        lines.append(f"New Planning: {answer.planning}")
+    lines.append(f"Action: {answer.action}")
+    return "\n".join(lines)

@@ -1,0 +1,114 @@
+"""A peft LoRA adapter as a llama.cpp LoRA GGUF, written with the ``gguf`` package.
+
+llama.cpp reads an adapter as ``<base tensor>.lora_a`` / ``.lora_b`` pairs (A of
+shape rank x in, B of shape out x rank, as peft stores them) under the base
+model's architecture, with ``adapter.lora.alpha``; it applies ``scale * alpha /
+rank * B A``. Tensor names come from ``gguf``'s own map of Hugging Face names, and
+each pair is checked against the base GGUF's tensor before anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import MapGPTError
+
+# llama.cpp's converter stores these architectures' q/k rows permuted for its rope
+# layout (transformers undoes it when it reads the GGUF); a LoRA's B rows follow.
+_PERMUTED_QK = {"llama"}
+
+
+def _arch_of(reader) -> str:
+    field = reader.fields.get("general.architecture")
+    if field is None:
+        raise MapGPTError("the base GGUF has no general.architecture")
+    return field.contents()
+
+
+def _permute(rows: np.ndarray, n_head: int) -> np.ndarray:
+    return rows.reshape(n_head, 2, rows.shape[0] // n_head // 2, *rows.shape[1:]).swapaxes(1, 2).reshape(rows.shape)
+
+
+def read_adapter(folder: Path) -> tuple[dict, dict[str, np.ndarray]]:
+    config_path, weights_path = folder / "adapter_config.json", folder / "adapter_model.safetensors"
+    for p in (config_path, weights_path):
+        if not p.is_file():
+            raise MapGPTError(f"{folder} is not a peft adapter folder: {p.name} is missing")
+    from safetensors.numpy import load_file
+
+    return json.loads(config_path.read_text()), load_file(str(weights_path))
+
+
+def gguf_pairs(config: dict, tensors: dict[str, np.ndarray], base_gguf: Path) -> tuple[str, dict[str, np.ndarray]]:
+    """(architecture, {gguf name: float32 array}) for every LoRA tensor, checked
+    against the base model's shapes."""
+    import gguf
+
+    reader = gguf.GGUFReader(str(base_gguf))
+    arch = _arch_of(reader)
+    by_name = {v: k for k, v in gguf.MODEL_ARCH_NAMES.items()}
+    if arch not in by_name:
+        raise MapGPTError(f"gguf {gguf.__version__} does not know architecture {arch!r} of {base_gguf}")
+    blocks = int(reader.fields[f"{arch}.block_count"].contents())
+    name_map = gguf.get_tensor_name_map(by_name[arch], blocks)
+    base_shapes = {t.name: tuple(int(x) for x in reversed(t.shape.tolist())) for t in reader.tensors}
+    heads = int(reader.fields[f"{arch}.attention.head_count"].contents())
+    kv_field = reader.fields.get(f"{arch}.attention.head_count_kv")
+    kv_heads = int(kv_field.contents()) if kv_field is not None else heads
+    out: dict[str, np.ndarray] = {}
+    for key, value in sorted(tensors.items()):
+        for part, suffix in ((".lora_A.weight", "lora_a"), (".lora_B.weight", "lora_b")):
+            if key.endswith(part):
+                module = key[: -len(part)]
+                break
+        else:
+            raise MapGPTError(f"adapter tensor {key!r} is not a LoRA A or B matrix")
+        hf_name = module.removeprefix("base_model.model.")
+        base = name_map.get_name(hf_name + ".weight", try_suffixes=(".weight",))
+        if base is None:
+            raise MapGPTError(f"adapter tensor {key!r}: no GGUF name for {hf_name!r} in architecture {arch!r}")
+        if base not in base_shapes:
+            raise MapGPTError(f"adapter tensor {key!r}: the base GGUF {base_gguf} has no tensor {base!r}")
+        array = value.astype(np.float32)
+        if suffix == "lora_b" and arch in _PERMUTED_QK and hf_name.endswith(("q_proj", "k_proj")):
+            array = _permute(array, heads if hf_name.endswith("q_proj") else kv_heads)
+        out[f"{base}.{suffix}"] = array
+    for name in [n for n in out if n.endswith(".lora_a")]:
+        base = name[: -len(".lora_a")]
+        a, b = out[name], out.get(base + ".lora_b")
+        out_features, in_features = base_shapes[base]
+        if b is None or a.shape[1] != in_features or b.shape[0] != out_features or a.shape[0] != b.shape[1]:
+            raise MapGPTError(f"LoRA pair for {base}: A {a.shape}, B {None if b is None else b.shape} do not fit "
+                              f"the base tensor ({out_features} x {in_features})")
+    if config.get("r") and any(a.shape[0] != config["r"] for n, a in out.items() if n.endswith(".lora_a")):
+        raise MapGPTError(f"adapter rank differs from adapter_config.json's r={config['r']}")
+    return arch, out
+
+
+def export_lora(adapter: Path, base_gguf: Path, output: Path) -> Path:
+    """Write ``output`` (a LoRA GGUF for ``base_gguf``) from a peft adapter folder."""
+    import gguf
+
+    config, tensors = read_adapter(Path(adapter))
+    if config.get("peft_type", "LORA") != "LORA":
+        raise MapGPTError(f"{adapter}: a {config.get('peft_type')} adapter, not LoRA")
+    if config.get("use_dora") or config.get("use_rslora"):
+        raise MapGPTError(f"{adapter}: DoRA / rsLoRA adapters have no llama.cpp LoRA form")
+    arch, pairs = gguf_pairs(config, tensors, Path(base_gguf))
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_suffix(output.suffix + ".part")
+    writer = gguf.GGUFWriter(str(tmp), arch)
+    writer.add_string("general.type", "adapter")
+    writer.add_string("adapter.type", "lora")
+    writer.add_float32("adapter.lora.alpha", float(config.get("lora_alpha", config.get("r", 1))))
+    for name, array in pairs.items():
+        writer.add_tensor(name, array)
+    writer.write_header_to_file()
+    writer.write_kv_data_to_file()
+    writer.write_tensors_to_file()
+    writer.close()
+    tmp.replace(output)
+    return output

@@ -1,0 +1,324 @@
+"""The navigator pipeline: expert labels, training data, LoRA training and export."""
+
+import json
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from mapgpt_local.cli import main
+from mapgpt_local.decoding.constraint import AnswerConstraint, render_regex
+from mapgpt_local.mapgpt.parse import parse_answer
+from mapgpt_local.navigator.expert import clauses_done, instruction_clauses, plain_text
+from mapgpt_local.navigator.make_data import read_rows
+from mapgpt_local.navigator.train import batch_rows, shared_prefix, Sample
+
+from conftest import require
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def cli(*args):
+    return main([*map(str, args)])
+
+
+def make_demo_data(folder: Path, *extra) -> list[dict]:
+    assert cli("make-data", "--backend", "rule", "--output", folder, "--quiet", *extra) == 0
+    return read_rows(folder / "train.jsonl")
+
+
+# --- expert ------------------------------------------------------------------
+
+def test_instruction_clauses_and_progress():
+    clauses = instruction_clauses("Walk past the sofa, then turn left. Go up the stairs and then stop; wait at the top!")
+    assert clauses == ["Walk past the sofa", "turn left", "Go up the stairs", "stop", "wait at the top"]
+    assert [clauses_done(5, f) for f in (0.0, 0.19, 0.2, 0.99, 1.0)] == [0, 0, 1, 4, 5]
+    assert plain_text('caf\u00e9 "quoted"\\ \n line') == "cafe 'quoted'/ line"
+
+
+def test_expert_labels_reproduce_the_shortest_path(tmp_path):
+    """Replaying the expert's answers through run: every demo episode succeeds, and
+    with stop allowed from the start the walk is the shortest path (SPL 100)."""
+    for stop_after, want_spl in (("0", 100.0), ("3", None)):
+        data = tmp_path / f"data{stop_after}"
+        rows = make_demo_data(data, "--detour", "0", "--variants", "map", "--stop-after", stop_after)
+        script = {}
+        for row in rows:
+            script.setdefault(row["episode"], []).append(row["target"])
+        (tmp_path / "script.json").write_text(json.dumps(script))
+        out = tmp_path / f"run{stop_after}"
+        assert cli("run", "--backend", "scripted", "--script", tmp_path / "script.json", "--output", out,
+                   "--stop-after", stop_after, "--quiet") == 0
+        metrics = json.loads((out / "metrics.json").read_text())
+        assert metrics["n"] == 21 and metrics["sr"] == 100.0
+        if want_spl is not None:
+            assert metrics["spl"] == pytest.approx(want_spl)
+
+
+def test_training_prompts_are_the_prompts_run_sends(tmp_path):
+    """The same states rendered by make-data and by run (replaying the executed
+    answers): system and user messages equal byte for byte, in every variant."""
+    rows = make_demo_data(tmp_path / "data", "--detour", "0.3", "--variants", "map,no-map,no-planning")
+    assert {r["executed"] for r in rows if r["variant"] == "map"} == {"expert", "detour"}
+    for variant, flags in (("map", []), ("no-map", ["--no-map"]), ("no-planning", ["--no-planning"])):
+        mine = sorted((r for r in rows if r["variant"] == variant), key=lambda r: (r["episode"], r["step"]))
+        script = {}
+        for r in mine:
+            script.setdefault(r["episode"], []).append(r["executed_answer"] or r["target"])
+        (tmp_path / "s.json").write_text(json.dumps(script))
+        out = tmp_path / f"run-{variant}"
+        assert cli("run", "--backend", "scripted", "--script", tmp_path / "s.json", "--output", out, "--quiet",
+                   *flags) == 0
+        for episode, answers in script.items():
+            log = json.loads((out / "episodes" / f"{episode}.json").read_text())
+            steps = [r for r in mine if r["episode"] == episode]
+            assert len(log["steps"]) == len(steps) == len(answers)
+            for record, row in zip(log["steps"], steps):
+                assert record["prompt"] == row["messages"][1]["content"]
+                assert log["system"] == row["messages"][0]["content"]
+
+
+def test_every_target_parses_under_the_run_time_constraint(tmp_path):
+    rows = make_demo_data(tmp_path / "data", "--variants", "map,no-planning", "--thought-chars", "300",
+                          "--planning-chars", "200")
+    for row in rows:
+        planning = row["variant"] != "no-planning"
+        c = AnswerConstraint(labels=tuple(row["labels"]), planning=planning, thought_chars=300, planning_chars=200)
+        assert re.fullmatch(render_regex(c), row["target"]), row["target"]
+        parsed = parse_answer(row["target"], list(row["labels"]))
+        assert parsed.ok and len(parsed.thought) <= 300 and len(parsed.planning) <= 200
+        assert len(parsed.distance) <= c.distance_chars
+        assert bool(parsed.planning) == planning
+    json_rows = make_demo_data(tmp_path / "json", "--variants", "map", "--response-format", "json")
+    for row in json_rows:
+        answer = json.loads(row["target"])
+        assert list(answer) == ["Thought", "New Planning", "Action"] and answer["Action"] in row["labels"]
+        assert not re.search(r'["\\]', answer["Thought"] + answer["New Planning"])
+
+
+def test_make_data_is_deterministic_and_holds_out_scans(tmp_path):
+    a = (tmp_path / "a")
+    make_demo_data(a, "--seed", "3")
+    make_demo_data(tmp_path / "b", "--seed", "3")
+    assert (a / "train.jsonl").read_bytes() == (tmp_path / "b" / "train.jsonl").read_bytes()
+    summary = json.loads((a / "summary.json").read_text())
+    assert summary["rows"]["train/map"] == summary["rows"]["train/no-map"] > 0
+    assert summary["tokens"]["target"]["max"] > 0
+    # the demo house is one scan: holding it out leaves nothing to train on
+    assert cli("make-data", "--backend", "rule", "--output", tmp_path / "c", "--holdout-scans", "1", "--quiet") == 2
+
+
+def test_make_data_refuses_val_unseen_scans(real_data, tmp_path, capsys):
+    assert cli("make-data", "--dataset", "r2r", "--data-dir", real_data.root, "--split", "val_unseen",
+               "--backend", "rule", "--output", tmp_path / "x", "--quiet") == 2
+    assert "val_unseen judges" in capsys.readouterr().err
+    from mapgpt_local.data import load_episodes
+    from mapgpt_local.errors import MapGPTError
+    from mapgpt_local.navigator.make_data import check_scans
+
+    unseen = load_episodes(real_data, "r2r", "val_unseen")[:2]
+    with pytest.raises(MapGPTError, match="val-unseen scans"):
+        check_scans(real_data, load_episodes(real_data, "r2r", "train")[:3] + unseen)
+
+
+def test_make_data_on_real_train_scans(real_data, tmp_path):
+    assert cli("make-data", "--dataset", "r2r", "--data-dir", real_data.root, "--per-scene", "1", "--limit", "12",
+               "--holdout-scans", "2", "--backend", "rule", "--output", tmp_path / "d", "--quiet") == 0
+    summary = json.loads((tmp_path / "d" / "summary.json").read_text())
+    assert len(summary["holdout_scans"]) == 2 and not set(summary["holdout_scans"]) & set(summary["train_scans"])
+    held = read_rows(tmp_path / "d" / "heldout.jsonl")
+    assert held and {r["scan"] for r in held} <= set(summary["holdout_scans"])
+
+
+# --- training ----------------------------------------------------------------
+
+def test_batch_order_depends_only_on_seed_and_step():
+    steps = [batch_rows(10, 4, k, seed=1) for k in range(5)]
+    flat = [i for s in steps for i in s]
+    assert sorted(flat[:10]) == list(range(10)) and sorted(flat[10:20]) == list(range(10))
+    assert batch_rows(10, 4, 3, seed=1) == steps[3] and batch_rows(10, 4, 3, seed=2) != steps[3]
+
+
+def test_shared_prefix_leaves_each_prompt_its_last_token():
+    a = Sample("a", (1, 2, 3, 4), (9,))
+    b = Sample("b", (1, 2, 3, 5, 6), (9,))
+    assert shared_prefix([a, b]) == 3 and shared_prefix([a]) == 3 and shared_prefix([a, Sample("c", (7,), (9,))]) == 0
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    require("torch", "transformers", "peft", extra="train")
+    from tiny_models import build_sliding_window_model
+
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    root = tmp_path_factory.mktemp("nav")
+    model = build_sliding_window_model(root / "model")
+    # a random 0.02-scale (tied) output layer keeps every logit near 0, so no adapter
+    # could lower the loss much: widen it
+    weights = AutoModelForCausalLM.from_pretrained(model)
+    with torch.no_grad():
+        weights.get_input_embeddings().weight.mul_(25.0)
+    weights.save_pretrained(model)
+    data = root / "data"
+    assert cli("make-data", "--backend", "transformers", "--model", model, "--output", data, "--quiet",
+               "--limit", "4") == 0
+    return model, data
+
+
+def _load(model_dir):
+    from mapgpt_local.llm import hf
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    return hf.load_for_training(ModelRegistry.load().resolve(str(model_dir), backend="transformers"))
+
+
+def test_cached_prefix_loss_equals_the_full_forward(tiny):
+    """The shared prefix evaluated once (past the sliding window of 16) gives the loss
+    of each sample's own full forward pass."""
+    import torch
+
+    from mapgpt_local.navigator.train import AnswerLoss, encode, load_rows
+
+    model_dir, data = tiny
+    model, engine = _load(model_dir)
+    samples = encode(load_rows(data / "train.jsonl", "map")[:3], engine)
+    assert shared_prefix(samples) > 16
+    loss, n = AnswerLoss(model).batch(samples, backward=False)
+    want = 0.0
+    with torch.no_grad():
+        for s in samples:
+            logits = model(input_ids=torch.tensor([list(s.prompt) + list(s.target)])).logits[0]
+            at = logits[len(s.prompt) - 1: -1]
+            want += float(torch.nn.functional.cross_entropy(at, torch.tensor(s.target), reduction="sum"))
+    assert n == sum(len(s.target) for s in samples)
+    assert loss == pytest.approx(want, rel=1e-4)
+
+
+def _train(model_dir, data, out, *extra):
+    return cli("train", "--model", model_dir, "--data", data, "--output", out, "--batch", "2",
+               "--checkpoint-every", "2", "--quiet", "--threads", "1", *extra)
+
+
+def _adapter(out):
+    from safetensors.numpy import load_file
+
+    return load_file(str(out / "adapter" / "adapter_model.safetensors"))
+
+
+def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
+    model_dir, data = tiny
+    out = tmp_path / "t"
+    assert _train(model_dir, data, out, "--steps", "12", "--max-rows", "2", "--lr", "0.05", "--rank", "16") == 0
+    history = json.loads((out / "checkpoint" / "history.json").read_text())["steps"]
+    assert len(history) == 12 and history[-1]["loss"] < 0.8 * history[0]["loss"], [h["loss"] for h in history]
+    assert (out / "loss.png").stat().st_size > 1000
+    meta = json.loads((out / "adapter" / "training.json").read_text())
+    assert meta["settings"]["steps"] == 12 and meta["code"]["version"]
+    assert _train(model_dir, data, out, "--steps", "12", "--max-rows", "3") == 2  # other settings: refused
+
+
+def test_stopped_and_resumed_training_ends_with_the_same_adapter(tiny, tmp_path):
+    model_dir, data = tiny
+    whole, pieces = tmp_path / "whole", tmp_path / "pieces"
+    assert _train(model_dir, data, whole, "--steps", "6") == 0
+    assert _train(model_dir, data, pieces, "--steps", "6", "--stop-at", "3") == 0
+    assert not (pieces / "adapter").exists()
+    assert _train(model_dir, data, pieces, "--steps", "6") == 0
+    a, b = _adapter(whole), _adapter(pieces)
+    assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+    assert json.loads((pieces / "train.json").read_text())["pieces"] == 2
+
+
+def test_killed_training_resumes_to_the_same_adapter(tiny, tmp_path):
+    """SIGKILL after the first checkpoint, wherever the next step is, then resume."""
+    model_dir, data = tiny
+    whole, killed = tmp_path / "whole", tmp_path / "killed"
+    assert _train(model_dir, data, whole, "--steps", "8") == 0
+    args = [sys.executable, "-m", "mapgpt_local", "train", "--model", str(model_dir), "--data", str(data),
+            "--output", str(killed), "--batch", "2", "--checkpoint-every", "2", "--quiet",
+            "--threads", "1", "--steps", "8"]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 180
+    while not (killed / "checkpoint" / "state.pt").exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(30)
+    assert (killed / "checkpoint").exists() and not (killed / "adapter").exists()
+    assert _train(model_dir, data, killed, "--steps", "8") == 0
+    a, b = _adapter(whole), _adapter(killed)
+    assert all((a[k] == b[k]).all() for k in a)
+
+
+# --- the adapter in the run ------------------------------------------------
+
+def test_lora_gguf_round_trip_llama_cpp_against_peft(tmp_path):
+    """A random non-zero LoRA on a tiny llama GGUF: llama.cpp with the exported
+    adapter and transformers with peft give the same logits (q/k rows permuted as
+    llama.cpp's converter stores them)."""
+    require("llama_cpp", extra="llama")
+    torch = require("torch", "transformers", "peft", "gguf", extra="train")
+    import numpy as np
+    from peft import LoraConfig, get_peft_model
+    from transformers import AutoModelForCausalLM
+
+    import tiny_gguf
+    from mapgpt_local.llm.llama_cpp.capi import Weights
+    from mapgpt_local.llm.llama_cpp.context import SequenceContext
+    from mapgpt_local.navigator.lora_gguf import export_lora
+
+    base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
+    torch.manual_seed(0)
+    model = AutoModelForCausalLM.from_pretrained(tmp_path, gguf_file="tiny.gguf", dtype=torch.float32)
+    config = LoraConfig(r=4, lora_alpha=8, init_lora_weights=False,
+                        target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"])
+    peft_model = get_peft_model(model, config)
+    with torch.no_grad():
+        for name, p in peft_model.named_parameters():
+            if "lora_" in name:
+                p.mul_(3.0)
+    peft_model.save_pretrained(tmp_path / "adapter")
+    lora = export_lora(tmp_path / "adapter", base, tmp_path / "adapter.gguf")
+    tokens = [1, 300, 310, 320, 305, 340, 299, 350]
+    with torch.no_grad():
+        want = peft_model(input_ids=torch.tensor([tokens])).logits[0].numpy()
+        with peft_model.disable_adapter():
+            plain = peft_model(input_ids=torch.tensor([tokens])).logits[0].numpy()
+    weights = Weights(base)
+
+    def llama_logits(adapter):
+        sequence = SequenceContext(weights, 1, 128, 1, lora=adapter).sequences[0]
+        out = []
+        for t in tokens:
+            sequence.evaluate([t])
+            out.append(sequence.logits())
+        return np.array(out)
+
+    assert np.abs(llama_logits(None) - plain).max() < 0.01
+    got = llama_logits(weights.lora(lora))
+    assert np.abs(want - plain).max() > 5  # the adapter matters
+    assert np.abs(got - want).max() < 0.05
+
+
+def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
+    require("gguf", "safetensors", extra="train")
+    import numpy as np
+    from safetensors.numpy import save_file
+
+    import tiny_gguf
+
+    base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
+    folder = tmp_path / "adapter"
+    folder.mkdir()
+    (folder / "adapter_config.json").write_text(json.dumps({"peft_type": "LORA", "r": 2, "lora_alpha": 4}))
+    save_file({"base_model.model.model.layers.0.self_attn.q_proj.lora_A.weight": np.zeros((2, 99), np.float32),
+               "base_model.model.model.layers.0.self_attn.q_proj.lora_B.weight": np.zeros((64, 2), np.float32)},
+              str(folder / "adapter_model.safetensors"))
+    assert cli("export-lora", folder, "--base", base, "--output", tmp_path / "x.gguf") == 2
+    assert "do not fit" in capsys.readouterr().err
+    assert cli("export-lora", tmp_path, "--base", base, "--output", tmp_path / "x.gguf") == 2
