@@ -504,7 +504,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("interrupted: finished episodes are kept in the run directory; rerun the same command to resume", file=sys.stderr)
+        if args.command == "train":
+            print("interrupted: rerun the same command to resume from the last checkpoint", file=sys.stderr)
+        else:
+            print("interrupted: finished episodes are kept in the run directory; rerun the same command to resume",
+                  file=sys.stderr)
         return 130
 
 

@@ -39,6 +39,17 @@ def _resolved_model(args) -> tuple[str | None, str | None]:
     return str(path.resolve()), file_digest(path)
 
 
+def _resolved_lora(args) -> Path | None:
+    """The adapter a run applies: ``--lora``, else its registry entry's."""
+    if getattr(args, "lora", None):
+        return Path(args.lora)
+    if args.agent != "mapgpt" or args.backend in ("rule", "scripted", "openai"):
+        return None
+    from .llm.registry import ModelRegistry
+
+    return ModelRegistry.load().resolve(args.model, backend=args.backend).lora_path()
+
+
 def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
     """Everything a run's results depend on: every option of ``run`` (but the few
     in ``NOT_IDENTITY``), the data and split, and the contents of the prompt and
@@ -63,7 +74,8 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["captions_file"] = file_digest(captions) if Path(captions).is_file() else None
         config["model_path"], config["model_digest"] = _resolved_model(args)
         config["mmproj_digest"] = file_digest(args.mmproj) if args.mmproj else None
-        lora = getattr(args, "lora", None)
+        lora = _resolved_lora(args)
+        config["lora_path"] = str(Path(lora).resolve()) if lora else None
         config["lora_digest"] = (file_digest(lora) if Path(lora).is_file() else
                                  hashlib.sha256(json.dumps(folder_digests(lora)).encode()).hexdigest()) if lora else None
         config["script_digest"] = file_digest(args.script) if args.script else None

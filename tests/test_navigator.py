@@ -257,24 +257,21 @@ def test_killed_training_resumes_to_the_same_adapter(tiny, tmp_path):
 
 # --- the adapter in the run ------------------------------------------------
 
-def test_lora_gguf_round_trip_llama_cpp_against_peft(tmp_path):
-    """A random non-zero LoRA on a tiny llama GGUF: llama.cpp with the exported
-    adapter and transformers with peft give the same logits (q/k rows permuted as
-    llama.cpp's converter stores them)."""
+@pytest.fixture(scope="module")
+def tiny_lora(tmp_path_factory):
+    """A tiny llama GGUF, a random non-zero peft LoRA on it, and the LoRA exported."""
     require("llama_cpp", extra="llama")
     torch = require("torch", "transformers", "peft", "gguf", extra="train")
-    import numpy as np
     from peft import LoraConfig, get_peft_model
     from transformers import AutoModelForCausalLM
 
     import tiny_gguf
-    from mapgpt_local.llm.llama_cpp.capi import Weights
-    from mapgpt_local.llm.llama_cpp.context import SequenceContext
     from mapgpt_local.navigator.lora_gguf import export_lora
 
-    base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
+    root = tmp_path_factory.mktemp("lora")
+    base = tiny_gguf.write_text_model(root / "tiny.gguf")
     torch.manual_seed(0)
-    model = AutoModelForCausalLM.from_pretrained(tmp_path, gguf_file="tiny.gguf", dtype=torch.float32)
+    model = AutoModelForCausalLM.from_pretrained(root, gguf_file="tiny.gguf", dtype=torch.float32)
     config = LoraConfig(r=4, lora_alpha=8, init_lora_weights=False,
                         target_modules=["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj"])
     peft_model = get_peft_model(model, config)
@@ -282,8 +279,21 @@ def test_lora_gguf_round_trip_llama_cpp_against_peft(tmp_path):
         for name, p in peft_model.named_parameters():
             if "lora_" in name:
                 p.mul_(3.0)
-    peft_model.save_pretrained(tmp_path / "adapter")
-    lora = export_lora(tmp_path / "adapter", base, tmp_path / "adapter.gguf")
+    peft_model.save_pretrained(root / "adapter")
+    assert cli("export-lora", root / "adapter", "--base", base, "--output", root / "adapter.gguf") == 0
+    return base, peft_model, root / "adapter.gguf"
+
+
+def test_lora_gguf_round_trip_llama_cpp_against_peft(tiny_lora):
+    """llama.cpp with the exported adapter and transformers with peft give the same
+    logits (q/k rows permuted as llama.cpp's converter stores them)."""
+    import numpy as np
+    import torch
+
+    from mapgpt_local.llm.llama_cpp.capi import Weights
+    from mapgpt_local.llm.llama_cpp.context import SequenceContext
+
+    base, peft_model, lora = tiny_lora
     tokens = [1, 300, 310, 320, 305, 340, 299, 350]
     with torch.no_grad():
         want = peft_model(input_ids=torch.tensor([tokens])).logits[0].numpy()
@@ -303,6 +313,48 @@ def test_lora_gguf_round_trip_llama_cpp_against_peft(tmp_path):
     got = llama_logits(weights.lora(lora))
     assert np.abs(want - plain).max() > 5  # the adapter matters
     assert np.abs(got - want).max() < 0.05
+
+
+def test_run_with_lora_is_exact_across_parallel_and_joins_the_identity(tiny_lora, tmp_path):
+    base, _, lora = tiny_lora
+    common = ["run", "--model", base, "--lora", lora, "--limit", "3", "--max-actions", "3", "--quiet",
+              "--thought-chars", "20", "--planning-chars", "20", "--max-tokens", "64"]
+    assert cli(*common, "--output", tmp_path / "one") == 0
+    assert cli(*common, "--parallel", "3", "--output", tmp_path / "three") == 0
+    rows = [sorted(json.loads(l)["trajectory"] for l in (tmp_path / d / "preds.jsonl").read_text().splitlines())
+            for d in ("one", "three")]
+    assert rows[0] == rows[1]
+    for d in ("one", "three"):
+        answers = {}
+        for f in sorted((tmp_path / d / "episodes").iterdir()):
+            answers[f.name] = [s["raw"] for s in json.loads(f.read_text())["steps"]]
+        if d == "one":
+            first = answers
+    assert answers == first
+    config = json.loads((tmp_path / "one" / "config.json").read_text())
+    from mapgpt_local.identity import file_digest
+
+    assert config["lora_digest"] == file_digest(lora)
+    assert cli("run", "--model", base, "--limit", "1", "--max-actions", "2", "--quiet", "--thought-chars", "20",
+               "--planning-chars", "20", "--max-tokens", "64", "--output", tmp_path / "plain") == 0
+    plain = json.loads((tmp_path / "plain" / "episodes" / sorted(first)[0]).read_text())["steps"][0]["raw"]
+    assert plain != first[sorted(first)[0]][0]  # the adapter changed the answer
+
+
+def test_lora_refused_where_it_cannot_apply(tmp_path, capsys):
+    assert cli("run", "--backend", "openai", "--base-url", "http://127.0.0.1:9/v1", "--lora", tmp_path / "x.gguf",
+               "--limit", "1", "--quiet", "--output", tmp_path / "r") == 2
+    assert "llama-server --lora" in capsys.readouterr().err
+
+
+def test_make_data_with_a_student_keeps_the_experts_labels(tmp_path):
+    rows = make_demo_data(tmp_path / "d", "--student", "--beta", "0.3", "--detour", "0", "--variants", "map")
+    students = [r for r in rows if r["executed"] == "student"]
+    assert students and len(students) < len(rows)
+    for r in rows:
+        parsed = parse_answer(r["target"], list(r["labels"]))
+        assert parsed.ok and r["target"].startswith("Thought: ")  # the expert's voice, whoever acted
+    assert any(r["executed_answer"] for r in students)  # the rule's own answers were acted on
 
 
 def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):

@@ -22,6 +22,8 @@ class ModelSpec:
     images: bool = False
     description: str = ""
     obtain: str = ""
+    lora: str | None = None  # an adapter applied on top (llama-cpp: its GGUF; transformers: its peft folder)
+    training: dict = field(default_factory=dict)  # how a trained adapter was made (the registry's record)
 
     @property
     def gguf(self) -> bool:
@@ -61,6 +63,14 @@ class ModelSpec:
             return Path(getattr(module, self.source.get("function", "assemble"))())
         return Path(self.source["path"]).expanduser()
 
+    def lora_path(self) -> Path | None:
+        if not self.lora:
+            return None
+        path = Path(self.lora).expanduser()
+        if not path.exists():
+            raise ModelError(f"model {self.name!r}: its adapter {path} does not exist")
+        return path
+
     def mmproj(self) -> Path | None:
         value = self.source.get("mmproj")
         return Path(value).expanduser() if value else None
@@ -83,6 +93,8 @@ class ModelRegistry:
             raise ModelError(f"{path}: malformed JSON ({exc})") from None
         models = {}
         for i, entry in enumerate(raw.get("models", [])):
+            if isinstance(entry, dict) and entry.get("lora") and not Path(entry["lora"]).expanduser().is_absolute():
+                entry = {**entry, "lora": str(path.parent / entry["lora"])}  # relative to the registry file
             try:
                 spec = ModelSpec(**entry)
             except TypeError as exc:

@@ -318,6 +318,9 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
                 history.seconds += time.monotonic() - started
                 started = time.monotonic()
                 _write_checkpoint(output, model, optimizer, step, history)
+                if step % checkpoint_every == 0:
+                    # each checkpoint's adapter stays, for the learning curve
+                    model.save_pretrained(output / "snapshots" / f"step-{step:05d}")
             if step < settings.steps and (out_of_time or halt):
                 stopped = "time budget" if out_of_time else f"stopped at step {step}"
                 break
