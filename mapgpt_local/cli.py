@@ -114,6 +114,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
     run.add_argument("--seed", type=SEED, default=0)
     run.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
+    run.add_argument("--scans", default=None, help="only these scans' episodes (comma-joined), before sampling")
     run.add_argument("--shard", type=shard_spec, default=None, metavar="I/K",
                      help="run the I-th of K parts of the selected episodes (by episode id; combine with merge)")
     run.add_argument("--output", type=Path, default=None, help="run directory (default: a new runs/<dataset>-<split>-<agent>-<time>/)")
@@ -134,6 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     make.add_argument("--per-scene", type=POSITIVE, default=None, help="K seeded-random instructions per scan")
     make.add_argument("--seed", type=SEED, default=0)
     make.add_argument("--limit", type=POSITIVE, default=None, help="the first N episodes after sampling")
+    make.add_argument("--scans", default=None, help="only these scans' episodes (comma-joined), before sampling")
     make.add_argument("--output", type=Path, required=True, help="folder for train.jsonl, heldout.jsonl, summary.json")
     make.add_argument("--variants", default="map,no-map",
                       help="prompt variants, comma-joined: map, no-map, no-planning (the first decides the states)")
@@ -261,7 +263,7 @@ def cmd_run(args) -> int:
     data = DataDir(args.data_dir or default_data_dir())
     split = default_split(args.dataset, args.split)
     episodes = select_episodes(data, args.dataset, split, sample=args.sample, per_scene=args.per_scene,
-                               seed=args.seed, limit=args.limit)
+                               seed=args.seed, limit=args.limit, scans=args.scans)
     if args.shard:
         episodes = shard_episodes(episodes, *args.shard)
         if not episodes:
@@ -302,7 +304,7 @@ def cmd_make_data(args) -> int:
     if not variants:
         raise MapGPTError("--variants names no variant")
     episodes = select_episodes(data, args.dataset, split, sample=args.sample, per_scene=args.per_scene,
-                               seed=args.seed, limit=args.limit)
+                               seed=args.seed, limit=args.limit, scans=args.scans)
     sizer = build_backend(args)
     by_id = {ep.id: ep for ep in episodes}
 

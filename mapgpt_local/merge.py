@@ -46,7 +46,8 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
 
     data = DataDir(base["data_dir"])
     episodes = select_episodes(data, base["dataset"], base["split"], sample=base.get("sample"),
-                               per_scene=base.get("per_scene"), seed=base.get("seed", 0), limit=base.get("limit"))
+                               per_scene=base.get("per_scene"), seed=base.get("seed", 0), limit=base.get("limit"),
+                               scans=base.get("scans"))
     rows: dict[str, dict] = {}
     failures: dict[str, dict] = {}
     source: dict[str, Path] = {}

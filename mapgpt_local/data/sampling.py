@@ -61,12 +61,20 @@ def shard_episodes(episodes: list[Episode], index: int, shards: int) -> list[Epi
     return [ep for ep in episodes if shard_of(ep.id, shards) == index]
 
 
-def select_episodes(data: "DataDir", dataset: str, split: str, *, sample=None, per_scene=None, seed=0, limit=None):
-    """The episodes a run's selection options pick, in order (shards aside)."""
+def select_episodes(data: "DataDir", dataset: str, split: str, *, sample=None, per_scene=None, seed=0, limit=None,
+                    scans=None):
+    """The episodes a run's selection options pick, in order (shards aside);
+    ``scans`` (comma-joined) keeps those scans' episodes before sampling."""
     from .datasets import load_episodes
 
-    episodes = sample_episodes(load_episodes(data, dataset, split), sample=sample, per_scene=per_scene,
-                               seed=seed, limit=limit)
+    pool = load_episodes(data, dataset, split)
+    if scans:
+        wanted = {s.strip() for s in scans.split(",") if s.strip()}
+        unknown = sorted(wanted - {ep.scan for ep in pool})
+        if unknown:
+            raise DataError(f"--scans: no episodes of {dataset} {split} in scan(s) {', '.join(unknown)}")
+        pool = [ep for ep in pool if ep.scan in wanted]
+    episodes = sample_episodes(pool, sample=sample, per_scene=per_scene, seed=seed, limit=limit)
     if not episodes:
         raise DataError(f"no episodes selected from {dataset} {split} in {data.root}")
     return episodes

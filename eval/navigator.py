@@ -1,0 +1,157 @@
+"""The trained navigator: its learning curve on held-out train scans, and val-unseen.
+
+    python eval/navigator.py curve --train DIR [--episodes 50] [--output FILE] [-- RUN FLAGS]
+    python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
+                                     [--tasks r2r,reverie] [--output FILE] [-- RUN FLAGS]
+
+``curve``: every snapshot of a training run (``DIR/snapshots/step-N``) exported to a
+LoRA GGUF and run on ``--episodes`` seeded episodes of the training data's held-out
+train scans (never val-unseen: no data size or checkpoint is chosen by its score),
+with its validation loss beside it. ``compare``: R2R val-unseen (and REVERIE
+val-unseen, zero-shot transfer) with the base model, the trained model with the map,
+the no-map adapter on ``--no-map`` prompts, the trained model without the grammar,
+and the rule and random baselines, through ``mapgpt-local report`` (95% intervals,
+paired differences to the first row). Runs are kept under ``--runs-dir`` and resumed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mapgpt_local.provenance import code_version, describe  # noqa: E402
+from mapgpt_local.report import build_report, render_markdown  # noqa: E402
+
+
+def run(args: list[str], run_dir: Path) -> dict:
+    command = [sys.executable, "-m", "mapgpt_local", "run", "--quiet", *args, "--output", str(run_dir)]
+    print(f"{run_dir.name}: {shlex.join(command[3:])}", flush=True)
+    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"run failed ({run_dir}):\n{done.stderr[-3000:]}")
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def export(snapshot: Path) -> Path:
+    out = snapshot / "adapter.gguf"
+    if not out.is_file():
+        subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(snapshot), "--output", str(out)],
+                       cwd=ROOT, check=True, capture_output=True)
+    return out
+
+
+def head(title: str, started: float, note: str | None) -> list[str]:
+    return [f"# {title}", "",
+            f"- command: `python eval/navigator.py {shlex.join(sys.argv[1:])}`",
+            f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
+            f"- written by code {describe(code_version())} (the code column says which code made each row)",
+            f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
+            *([f"- note: {note}"] if note else []), ""]
+
+
+def curve(args) -> list[str]:
+    train_dir = args.train
+    settings = json.loads((train_dir / "settings.json").read_text())
+    data_dir = Path(settings["data"]).parent
+    summary = json.loads((data_dir / "summary.json").read_text())
+    held = summary["holdout_scans"]
+    if not held:
+        sys.exit(f"{data_dir} has no held-out scans (make-data --holdout-scans K)")
+    history = {}
+    for source in (train_dir / "checkpoint" / "history.json",):
+        if source.is_file():
+            history = {v["step"]: v["loss"] for v in json.loads(source.read_text())["validation"]}
+    snapshots = sorted((train_dir / "snapshots").glob("step-*"))
+    if args.steps:
+        wanted = {int(s) for s in args.steps.split(",")}
+        snapshots = [s for s in snapshots if int(s.name.split("-")[1]) in wanted]
+    select = ["--dataset", "r2r", "--data-dir", str(args.data_dir), "--split", "train", "--scans", ",".join(held),
+              "--sample", str(args.episodes), "--seed", "0", *args.extra]
+    rows = ["| step | training samples | SR | OSR | SPL | NE | validation loss | s/step |", "|---|---|---|---|---|---|---|---|"]
+    if not args.no_base:
+        base = run(select, args.runs_dir / "curve" / "step-00000")
+        rows.append(f"| 0 (base model) | 0 | {base['sr']:.1f} | {base['osr']:.1f} | {base['spl']:.1f} | "
+                    f"{base['ne']:.2f} | | {base.get('seconds_per_step', 0):.2f} |")
+    for snap in snapshots:
+        step = int(snap.name.split("-")[1])
+        m = run([*select, "--lora", str(export(snap))], args.runs_dir / "curve" / snap.name)
+        loss = history.get(step)
+        rows.append(f"| {step} | {step * settings['batch']} | {m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | "
+                    f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} |")
+    return [f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
+            f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
+            f"rank {settings['rank']}, variant {settings['variant']}).", "", *rows, ""]
+
+
+def compare(args) -> list[str]:
+    sections = []
+    for task in args.tasks.split(","):
+        select = ["--dataset", task, "--data-dir", str(args.data_dir), "--split", "val_unseen",
+                  "--sample", str(args.sample), "--seed", "0", *args.extra]
+        grid = [("base model (Gemma 3 270M)", []), ("trained, map", ["--lora", str(args.map_adapter)])]
+        if args.nomap_adapter and task == "r2r":
+            grid.append(("trained without the map (--no-map)", ["--no-map", "--lora", str(args.nomap_adapter)]))
+        if task == "r2r":
+            grid.append(("trained, map, no grammar", ["--no-grammar", "--lora", str(args.map_adapter)]))
+        grid += [("rule", ["--backend", "rule"]), ("random", ["--agent", "random"])]
+        dirs, labels = [], {}
+        for label, flags in grid:
+            d = args.runs_dir / task / label.split(" (")[0].replace(", ", "-").replace(" ", "-")
+            run([*select, *flags], d)
+            dirs.append(d)
+            labels[d.name] = label
+        report = build_report(dirs, samples=2000, seed=0)
+        for row in report.rows:
+            row["run"] = labels.get(Path(row["path"]).name, row["run"])
+        sections += [f"## {task.upper()} val-unseen, {args.sample} seeded episodes", "", render_markdown(report), ""]
+    return sections
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("mode", choices=["curve", "compare"])
+    parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
+    parser.add_argument("--train", type=Path, help="curve: the training run's folder")
+    parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
+    parser.add_argument("--episodes", type=int, default=50)
+    parser.add_argument("--no-base", action="store_true", help="curve: leave out the base model's row")
+    parser.add_argument("--map-adapter", type=Path)
+    parser.add_argument("--nomap-adapter", type=Path)
+    parser.add_argument("--sample", type=int, default=216)
+    parser.add_argument("--tasks", default="r2r,reverie")
+    parser.add_argument("--note", default=None)
+    parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
+    parser.add_argument("--output", type=Path, default=None)
+    parser.add_argument("extra", nargs="*", help="run flags after --")
+    args = parser.parse_args()
+    started = time.time()
+    if args.mode == "curve":
+        if not args.train:
+            parser.error("curve needs --train DIR")
+        body, title = curve(args), "The navigator's learning curve (held-out train scans)"
+    else:
+        if not args.map_adapter:
+            parser.error("compare needs --map-adapter FILE")
+        body, title = compare(args), "The trained navigator on val-unseen"
+    text = "\n".join(head(title, started, args.note) + body)
+    if args.output:
+        args.output.parent.mkdir(parents=True, exist_ok=True)
+        args.output.write_text(text)
+        print(f"wrote {args.output}")
+    else:
+        print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
