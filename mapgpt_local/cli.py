@@ -177,6 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--base", default=None, help="the llama-cpp model it was trained on: registry name or GGUF path "
                                                  "(default: the llama-cpp default model)")
     ex.add_argument("--output", type=Path, required=True, help="the LoRA GGUF to write")
+    ex.add_argument("--dtype", default="f32", choices=["f32", "f16"], help="tensor type (f16: half the size)")
 
     views = sub.add_parser("views", help="render the 36 views of every viewpoint from Matterport3D skyboxes (one-stage images)")
     views.add_argument("--data-dir", type=Path, default=None,
@@ -365,7 +366,7 @@ def cmd_export_lora(args) -> int:
     from .navigator.lora_gguf import export_lora
 
     base = ModelRegistry.load().resolve(args.base, backend="llama-cpp").locate()
-    out = export_lora(args.adapter, base, args.output)
+    out = export_lora(args.adapter, base, args.output, args.dtype)
     print(f"{out} ({out.stat().st_size / 1e6:.1f} MB, sha256 {file_digest(out)[:16]}...) for {base}")
     return 0
 

@@ -281,6 +281,9 @@ def tiny_lora(tmp_path_factory):
                 p.mul_(3.0)
     peft_model.save_pretrained(root / "adapter")
     assert cli("export-lora", root / "adapter", "--base", base, "--output", root / "adapter.gguf") == 0
+    assert cli("export-lora", root / "adapter", "--base", base, "--output", root / "adapter16.gguf",
+               "--dtype", "f16") == 0
+    assert (root / "adapter16.gguf").stat().st_size < 0.6 * (root / "adapter.gguf").stat().st_size
     return base, peft_model, root / "adapter.gguf"
 
 
@@ -313,6 +316,8 @@ def test_lora_gguf_round_trip_llama_cpp_against_peft(tiny_lora):
     got = llama_logits(weights.lora(lora))
     assert np.abs(want - plain).max() > 5  # the adapter matters
     assert np.abs(got - want).max() < 0.05
+    half = llama_logits(weights.lora(lora.with_name("adapter16.gguf")))
+    assert np.abs(half - want).max() < 0.1
 
 
 def test_run_with_lora_is_exact_across_parallel_and_joins_the_identity(tiny_lora, tmp_path):

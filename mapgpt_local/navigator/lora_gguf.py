@@ -88,8 +88,11 @@ def gguf_pairs(config: dict, tensors: dict[str, np.ndarray], base_gguf: Path) ->
     return arch, out
 
 
-def export_lora(adapter: Path, base_gguf: Path, output: Path) -> Path:
-    """Write ``output`` (a LoRA GGUF for ``base_gguf``) from a peft adapter folder."""
+def export_lora(adapter: Path, base_gguf: Path, output: Path, dtype: str = "f32") -> Path:
+    """Write ``output`` (a LoRA GGUF for ``base_gguf``) from a peft adapter folder;
+    ``dtype`` f16 halves the file."""
+    if dtype not in ("f32", "f16"):
+        raise MapGPTError(f"LoRA GGUF type {dtype!r}: f32 or f16")
     import gguf
 
     config, tensors = read_adapter(Path(adapter))
@@ -105,7 +108,7 @@ def export_lora(adapter: Path, base_gguf: Path, output: Path) -> Path:
     writer.add_string("adapter.type", "lora")
     writer.add_float32("adapter.lora.alpha", float(config.get("lora_alpha", config.get("r", 1))))
     for name, array in pairs.items():
-        writer.add_tensor(name, array)
+        writer.add_tensor(name, array.astype(np.float16) if dtype == "f16" else array)
     writer.write_header_to_file()
     writer.write_kv_data_to_file()
     writer.write_tensors_to_file()
