@@ -132,8 +132,10 @@ def main() -> int:
     parser.add_argument("--note", default=None)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
     parser.add_argument("--output", type=Path, default=None)
-    parser.add_argument("extra", nargs="*", help="run flags after --")
-    args = parser.parse_args()
+    argv = sys.argv[1:]
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    args.extra = extra  # run flags after --
     started = time.time()
     if args.mode == "curve":
         if not args.train:

@@ -48,12 +48,12 @@ def build_backend(args):
         return llama_cpp.load(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
                               grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
                               action_scores=args.action_scores, mmproj=args.mmproj, sequences=n,
-                              weight_layout=args.weight_layout, lora=args.lora or spec.lora_path())
+                              weight_layout=args.weight_layout, lora=args.lora)
     if name == "transformers":
         from .llm import hf
 
         return hf.load(spec, n_ctx=args.n_ctx, grammar_dir=args.grammars, action_scores=args.action_scores,
-                       lora=args.lora or spec.lora_path())
+                       lora=args.lora)
     raise MapGPTError(f"unknown backend {name!r}")
 
 

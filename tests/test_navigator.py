@@ -379,3 +379,35 @@ def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
     assert cli("export-lora", folder, "--base", base, "--output", tmp_path / "x.gguf") == 2
     assert "do not fit" in capsys.readouterr().err
     assert cli("export-lora", tmp_path, "--base", base, "--output", tmp_path / "x.gguf") == 2
+
+
+@pytest.mark.llama
+@pytest.mark.hf
+def test_the_shipped_navigator_answers_alike_in_both_backends(tmp_path):
+    """The registry's navigator: llama.cpp with the LoRA GGUF and transformers with
+    the peft folder give the same greedy constrained action and Thought on demo
+    prompts (the Distance digits may differ: llama.cpp's Q4_K_M kernels against the
+    dequantised weights in torch), and the adapter changes what the base model says."""
+    require("llama_cpp", extra="llama")
+    require("torch", "transformers", "peft", "gguf", extra="train")
+    from mapgpt_local.llm import hf, llama_cpp
+    from mapgpt_local.llm.base import CompletionRequest
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    rows = make_demo_data(tmp_path / "d", "--variants", "map", "--detour", "0", "--limit", "12")
+    chosen = [r for r in rows if r["step"] == 1][:3]
+    registry = ModelRegistry.load()
+    backends = [llama_cpp.load(registry.resolve("gemma3-270m-nav", "llama-cpp")),
+                hf.load(registry.resolve("gemma3-270m-nav-hf", "transformers"))]
+    base = llama_cpp.load(registry.resolve("gemma3-270m", "llama-cpp"))
+    changed = 0
+    for row in chosen:
+        request = CompletionRequest(row["messages"][0]["content"], row["messages"][1]["content"],
+                                    AnswerConstraint(labels=tuple(row["labels"]), thought_chars=1000,
+                                                     planning_chars=600), max_tokens=1000)
+        answers = [b.complete(request).text for b in backends]
+        parsed = [parse_answer(a, list(row["labels"])) for a in answers]
+        assert parsed[0].ok and parsed[1].ok
+        assert parsed[0].action == parsed[1].action and parsed[0].thought == parsed[1].thought, answers
+        changed += base.complete(request).text != answers[0]
+    assert changed == len(chosen)

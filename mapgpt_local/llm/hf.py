@@ -289,9 +289,11 @@ class TransformersEngine:
 
 
 def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, lora: Path | None = None) -> LocalBackend:
-    """``lora``: a peft adapter folder, applied with peft (and merged: same answers, no extra cost)."""
+    """``lora``: a peft adapter folder (default: the registry entry's), applied with
+    peft and merged (same answers, no extra cost)."""
     path = spec.locate()
     model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
+    lora = lora or spec.lora_path()
     if lora is not None:
         model = with_adapter(model, Path(lora))
     ctx = n_ctx or spec.context_size or getattr(model.config, "max_position_embeddings", 4096)

@@ -184,7 +184,7 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
          lora: Path | None = None) -> LocalBackend:
     """The backend on the first sequence; ``siblings()`` gives the other ``sequences``
     (text prompts only: a multimodal model holds one). ``lora``: a LoRA adapter GGUF
-    applied to every sequence."""
+    applied to every sequence (default: the registry entry's)."""
     try:
         import llama_cpp
     except ImportError:
@@ -192,6 +192,7 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
     check_version(llama_cpp)
     path = spec.locate()
     check_gguf(path)
+    lora = lora or spec.lora_path()
     projector = Path(mmproj) if mmproj else spec.mmproj()
     n_ctx = n_ctx or spec.context_size
     threads = threads or default_threads()

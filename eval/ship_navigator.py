@@ -1,0 +1,89 @@
+"""Copy a trained adapter into models/ with its record, for the registry's navigator.
+
+    python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav]
+
+Takes the training run's finished ``adapter/`` (or snapshot ``step-N``), writes
+``models/<name>/``: the peft folder (for ``--backend transformers``), its llama.cpp
+LoRA GGUF in f16 (``adapter.gguf``), and ``training.json`` (base model, the
+training and data commands' settings, steps, wall time, losses, code). Then sets the
+``training`` record of the registry entries ``<name>`` and ``<name>-hf``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mapgpt_local.identity import file_digest  # noqa: E402
+from mapgpt_local.provenance import code_version  # noqa: E402
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--train", type=Path, required=True)
+    parser.add_argument("--step", type=int, default=None, help="a snapshot (default: the finished adapter)")
+    parser.add_argument("--name", default="gemma3-270m-nav")
+    args = parser.parse_args()
+    source = args.train / "snapshots" / f"step-{args.step:05d}" if args.step else args.train / "adapter"
+    if not (source / "adapter_model.safetensors").is_file():
+        sys.exit(f"{source} holds no adapter")
+    settings = json.loads((args.train / "settings.json").read_text())
+    history = json.loads((args.train / "checkpoint" / "history.json").read_text())
+    step = args.step or settings["steps"]
+    data_summary = json.loads((Path(settings["data"]).parent / "summary.json").read_text())
+    losses = [h for h in history["steps"] if h["step"] <= step]
+    seconds = sum(h["seconds"] for h in losses)
+    target = ROOT / "models" / args.name
+    if target.exists():
+        shutil.rmtree(target)
+    target.mkdir(parents=True)
+    for name in ("adapter_config.json", "adapter_model.safetensors"):
+        shutil.copy2(source / name, target / name)
+    subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(target), "--dtype", "f16",
+                    "--output", str(target / "adapter.gguf")], cwd=ROOT, check=True, capture_output=True)
+    record = {
+        "base": "gemma3-270m (Gemma 3 270M base, Q4_K_M GGUF; trained on its transformers dequantisation)",
+        "train_command": (f"mapgpt-local train --data {Path(settings['data']).parent.name} --output "
+                          f"{args.train.name} --steps {settings['steps']} --batch {settings['batch']} "
+                          f"--lr {settings['lr']} --rank {settings['rank']} --alpha {settings['alpha']} "
+                          f"--variant {settings['variant']} --seed {settings['seed']}"),
+        "data": {"make_data_settings": {k: data_summary["settings"].get(k) for k in
+                                        ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
+                                         "holdout_scans", "options_layout", "system")},
+                 "rows": data_summary["rows"], "holdout_scans": data_summary["holdout_scans"],
+                 "sha256": settings["data_sha256"]},
+        "steps": step,
+        "of_steps": settings["steps"],
+        "samples": step * settings["batch"],
+        "train_seconds": round(seconds, 1),
+        "first_loss": losses[0]["loss"] if losses else None,
+        "last_loss": losses[-1]["loss"] if losses else None,
+        "validation": [v for v in history["validation"] if v["step"] <= step],
+        "adapter_gguf_sha256": file_digest(target / "adapter.gguf"),
+        "code": code_version(),
+    }
+    (target / "training.json").write_text(json.dumps(record, indent=2) + "\n")
+    registry_path = ROOT / "models" / "registry.json"
+    registry = json.loads(registry_path.read_text())
+    found = 0
+    for entry in registry["models"]:
+        if entry["name"] in (args.name, f"{args.name}-hf"):
+            entry["training"] = {k: record[k] for k in ("train_command", "steps", "of_steps", "samples",
+                                                        "train_seconds", "last_loss")}
+            found += 1
+    if found != 2:
+        sys.exit(f"models/registry.json needs entries {args.name} and {args.name}-hf")
+    registry_path.write_text(json.dumps(registry, indent=2) + "\n")
+    print(f"wrote {target} (step {step}, {record['samples']} samples, {seconds / 3600:.2f} h)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
