@@ -88,7 +88,13 @@ def curve(args) -> list[str]:
         loss = history.get(step)
         rows.append(f"| {step} | {step * settings['batch']} | {m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | "
                     f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} |")
-    return [f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
+    trained = json.loads((train_dir / "checkpoint" / "history.json").read_text()) \
+        if (train_dir / "checkpoint" / "history.json").is_file() else {"steps": [], "seconds": 0, "pieces": 0}
+    cost = (f"Training so far: {len(trained['steps'])} of {settings['steps']} steps in {trained['pieces']} piece(s), "
+            f"{trained['seconds'] / 3600:.2f} h of wall time at the last checkpoint "
+            f"({3600 * len(trained['steps']) * settings['batch'] / max(trained['seconds'], 1):.0f} samples/h, "
+            "validation included).")
+    return [cost, "", f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
             f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
             f"rank {settings['rank']}, variant {settings['variant']}).", "", *rows, ""]
 
