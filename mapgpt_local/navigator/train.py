@@ -326,7 +326,10 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
                 break
     finally:
         bar.close()
+    from ..provenance import code_version
+
     summary = {"step": step, "steps": settings.steps, "stopped": stopped, "pieces": history.pieces,
+               "code": code_version(),
                "this_piece_steps": step - piece_start, "train_seconds": round(history.seconds, 1),
                "samples_per_hour": round(3600 * step * settings.batch / history.seconds, 1) if history.seconds else None,
                "last_loss": history.steps[-1]["loss"] if history.steps else None,
