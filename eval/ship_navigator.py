@@ -25,6 +25,16 @@ from mapgpt_local.identity import file_digest  # noqa: E402
 from mapgpt_local.provenance import code_version  # noqa: E402
 
 
+def _make_data_command(made: dict, output: str) -> str:
+    flags = [f"--dataset {made['dataset']}", "--data-dir DATA", f"--split {made['split']}"]
+    for key in ("per_scene", "sample", "limit", "scans"):
+        if made.get(key):
+            flags.append(f"--{key.replace('_', '-')} {made[key]}")
+    flags += [f"--seed {made['seed']}", f"--detour {made['detour']}", f"--variants {made['variants']}",
+              f"--holdout-scans {made['holdout_scans']}", f"--output {output}"]
+    return "mapgpt-local make-data " + " ".join(flags)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--train", type=Path, required=True)
@@ -44,8 +54,10 @@ def main() -> int:
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)
-    for name in ("adapter_config.json", "adapter_model.safetensors"):
-        shutil.copy2(source / name, target / name)
+    shutil.copy2(source / "adapter_model.safetensors", target / "adapter_model.safetensors")
+    config = json.loads((source / "adapter_config.json").read_text())
+    config["base_model_name_or_path"] = "gemma3-270m"  # the registry name, not a path on the training machine
+    (target / "adapter_config.json").write_text(json.dumps(config, indent=2) + "\n")
     subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(target), "--dtype", "f16",
                     "--output", str(target / "adapter.gguf")], cwd=ROOT, check=True, capture_output=True)
     record = {
@@ -54,6 +66,7 @@ def main() -> int:
                           f"{args.train.name} --steps {settings['steps']} --batch {settings['batch']} "
                           f"--lr {settings['lr']} --rank {settings['rank']} --alpha {settings['alpha']} "
                           f"--variant {settings['variant']} --seed {settings['seed']}"),
+        "data_command": _make_data_command(data_summary["settings"], Path(settings["data"]).parent.name),
         "data": {"make_data_settings": {k: data_summary["settings"].get(k) for k in
                                         ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
                                          "holdout_scans", "options_layout", "system")},
