@@ -34,12 +34,15 @@ from mapgpt_local.report import build_report, render_markdown  # noqa: E402
 
 
 def run(args: list[str], run_dir: Path) -> dict:
+    """The run's metrics, with ``code``: the code that started it."""
     command = [sys.executable, "-m", "mapgpt_local", "run", "--quiet", *args, "--output", str(run_dir)]
     print(f"{run_dir.name}: {shlex.join(command[3:])}", flush=True)
     done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
     if done.returncode != 0:
         sys.exit(f"run failed ({run_dir}):\n{done.stderr[-3000:]}")
-    return json.loads((run_dir / "metrics.json").read_text())
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics["code"] = describe(json.loads((run_dir / "config.json").read_text()).get("code"))
+    return metrics
 
 
 def export(snapshot: Path) -> Path:
@@ -54,7 +57,7 @@ def head(title: str, started: float, note: str | None) -> list[str]:
     return [f"# {title}", "",
             f"- command: `python eval/navigator.py {shlex.join(sys.argv[1:])}`",
             f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
-            f"- written by code {describe(code_version())} (the code column says which code made each row)",
+            f"- written by code {describe(code_version())}; the code column says which code ran each row",
             f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
             *([f"- note: {note}"] if note else []), ""]
 
@@ -77,17 +80,19 @@ def curve(args) -> list[str]:
         snapshots = [s for s in snapshots if int(s.name.split("-")[1]) in wanted]
     select = ["--dataset", "r2r", "--data-dir", str(args.data_dir), "--split", "train", "--scans", ",".join(held),
               "--sample", str(args.episodes), "--seed", "0", *args.extra]
-    rows = ["| step | training samples | SR | OSR | SPL | NE | validation loss | s/step |", "|---|---|---|---|---|---|---|---|"]
+    rows = ["| step | training samples | SR | OSR | SPL | NE | validation loss | s/step | code |",
+            "|---|---|---|---|---|---|---|---|---|"]
     if not args.no_base:
         base = run(select, args.runs_dir / "curve" / "step-00000")
         rows.append(f"| 0 (base model) | 0 | {base['sr']:.1f} | {base['osr']:.1f} | {base['spl']:.1f} | "
-                    f"{base['ne']:.2f} | | {base.get('seconds_per_step', 0):.2f} |")
+                    f"{base['ne']:.2f} | | {base.get('seconds_per_step', 0):.2f} | {base['code']} |")
     for snap in snapshots:
         step = int(snap.name.split("-")[1])
         m = run([*select, "--lora", str(export(snap))], args.runs_dir / "curve" / snap.name)
         loss = history.get(step)
         rows.append(f"| {step} | {step * settings['batch']} | {m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | "
-                    f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} |")
+                    f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} | "
+                    f"{m['code']} |")
     trained = json.loads((train_dir / "checkpoint" / "history.json").read_text()) \
         if (train_dir / "checkpoint" / "history.json").is_file() else {"steps": [], "seconds": 0, "pieces": 0}
     cost = (f"Training so far: {len(trained['steps'])} of {settings['steps']} steps in {trained['pieces']} piece(s), "
