@@ -3,9 +3,9 @@
     python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav]
 
 Takes the training run's finished ``adapter/`` (or snapshot ``step-N``), writes
-``models/<name>/``: the peft folder (for ``--backend transformers``), its llama.cpp
-LoRA GGUF in f16 (``adapter.gguf``), and ``training.json`` (base model, the
-training and data commands' settings, steps, wall time, losses, code). Then sets the
+``models/<name>/``: its llama.cpp LoRA GGUF in f16 (``adapter.gguf``, which the
+transformers backend applies through peft too), and ``training.json`` (base model,
+the training and data commands, steps, wall time, losses, code). Then sets the
 ``training`` record of the registry entries ``<name>`` and ``<name>-hf``.
 """
 
@@ -54,11 +54,8 @@ def main() -> int:
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)
-    shutil.copy2(source / "adapter_model.safetensors", target / "adapter_model.safetensors")
-    config = json.loads((source / "adapter_config.json").read_text())
-    config["base_model_name_or_path"] = "gemma3-270m"  # the registry name, not a path on the training machine
-    (target / "adapter_config.json").write_text(json.dumps(config, indent=2) + "\n")
-    subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(target), "--dtype", "f16",
+    # one f16 LoRA GGUF serves both backends (transformers applies it through peft)
+    subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(source), "--dtype", "f16",
                     "--output", str(target / "adapter.gguf")], cwd=ROOT, check=True, capture_output=True)
     record = {
         "base": "gemma3-270m (Gemma 3 270M base, Q4_K_M GGUF; trained on its transformers dequantisation)",

@@ -320,6 +320,26 @@ def test_lora_gguf_round_trip_llama_cpp_against_peft(tiny_lora):
     assert np.abs(half - want).max() < 0.1
 
 
+def test_transformers_takes_the_lora_gguf_back(tiny_lora, tmp_path):
+    """The exported GGUF applied through peft in the transformers backend gives the
+    logits of the peft adapter it came from (q/k rows permuted back)."""
+    import numpy as np
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    from mapgpt_local.llm.hf import with_adapter
+
+    base, peft_model, lora = tiny_lora
+    tokens = torch.tensor([[1, 300, 310, 320, 305, 340, 299, 350]])
+    with torch.no_grad():
+        want = peft_model(input_ids=tokens).logits[0].numpy()
+    for adapter, tolerance in ((lora, 1e-4), (lora.with_name("adapter16.gguf"), 0.1)):
+        fresh = AutoModelForCausalLM.from_pretrained(base.parent, gguf_file=base.name, dtype=torch.float32)
+        with torch.no_grad():
+            got = with_adapter(fresh, adapter)(input_ids=tokens).logits[0].numpy()
+        assert np.abs(got - want).max() < tolerance
+
+
 def test_run_with_lora_is_exact_across_parallel_and_joins_the_identity(tiny_lora, tmp_path):
     base, _, lora = tiny_lora
     common = ["run", "--model", base, "--lora", lora, "--limit", "3", "--max-actions", "3", "--quiet",
@@ -384,8 +404,8 @@ def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
 @pytest.mark.llama
 @pytest.mark.hf
 def test_the_shipped_navigator_answers_alike_in_both_backends(tmp_path):
-    """The registry's navigator: llama.cpp with the LoRA GGUF and transformers with
-    the peft folder give the same greedy constrained action and Thought on demo
+    """The registry's navigator: llama.cpp and transformers (through peft) with the
+    one LoRA GGUF give the same greedy constrained action and Thought on demo
     prompts (the Distance digits may differ: llama.cpp's Q4_K_M kernels against the
     dequantised weights in torch), and the adapter changes what the base model says."""
     require("llama_cpp", extra="llama")

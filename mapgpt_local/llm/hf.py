@@ -289,8 +289,8 @@ class TransformersEngine:
 
 
 def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, lora: Path | None = None) -> LocalBackend:
-    """``lora``: a peft adapter folder (default: the registry entry's), applied with
-    peft and merged (same answers, no extra cost)."""
+    """``lora``: a LoRA GGUF or a peft adapter folder (default: the registry entry's),
+    applied with peft and merged (same answers, no extra cost)."""
     path = spec.locate()
     model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
     lora = lora or spec.lora_path()
@@ -301,15 +301,20 @@ def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, 
     return LocalBackend(engine, engine.sequence, action_scores)
 
 
-def with_adapter(model, folder: Path):
-    """``model`` with the peft LoRA adapter in ``folder`` merged into its weights."""
-    if not (folder / "adapter_config.json").is_file():
-        raise ModelError(f"{folder} is not a peft adapter folder (no adapter_config.json); the llama.cpp backend "
-                         "takes the adapter's GGUF instead")
+def with_adapter(model, path: Path):
+    """``model`` with a LoRA adapter merged into its weights: a peft folder, or the
+    llama.cpp LoRA GGUF that ``export-lora`` writes (one file for both backends)."""
     try:
         from peft import PeftModel
     except ImportError:
         raise ModelError("a LoRA adapter in the transformers backend needs peft (the [train] extra)") from None
+    if path.is_file():
+        from ..navigator.lora_gguf import apply_lora_gguf
+
+        return apply_lora_gguf(model, path)
+    folder = path
+    if not (folder / "adapter_config.json").is_file():
+        raise ModelError(f"{folder} is neither a LoRA GGUF nor a peft adapter folder (no adapter_config.json)")
     try:
         merged = PeftModel.from_pretrained(model, str(folder)).merge_and_unload()
     except (ValueError, KeyError, RuntimeError) as exc:

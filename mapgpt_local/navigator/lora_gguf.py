@@ -115,3 +115,60 @@ def export_lora(adapter: Path, base_gguf: Path, output: Path, dtype: str = "f32"
     writer.close()
     tmp.replace(output)
     return output
+
+
+def _unpermute(rows: np.ndarray, n_head: int) -> np.ndarray:
+    return rows.reshape(n_head, rows.shape[0] // n_head // 2, 2, *rows.shape[1:]).swapaxes(1, 2).reshape(rows.shape)
+
+
+def apply_lora_gguf(model, path: Path):
+    """``model`` (a transformers causal LM) with a llama.cpp LoRA GGUF applied through
+    peft and merged: the inverse of ``export_lora``, so one adapter file serves both
+    backends."""
+    import gguf
+    import torch
+    from peft import LoraConfig, get_peft_model, set_peft_model_state_dict
+
+    reader = gguf.GGUFReader(str(path))
+    kind = reader.fields.get("general.type")
+    if kind is None or kind.contents() != "adapter":
+        raise MapGPTError(f"{path} is not a LoRA adapter GGUF (general.type is not 'adapter')")
+    arch = _arch_of(reader)
+    by_name = {v: k for k, v in gguf.MODEL_ARCH_NAMES.items()}
+    if arch not in by_name:
+        raise MapGPTError(f"gguf {gguf.__version__} does not know architecture {arch!r} of {path}")
+    config = model.config
+    name_map = gguf.get_tensor_name_map(by_name[arch], config.num_hidden_layers)
+    modules = {}
+    for name, module in model.named_modules():
+        if isinstance(module, torch.nn.Linear):
+            base = name_map.get_name(name + ".weight", try_suffixes=(".weight",))
+            if base is not None:
+                modules[base] = name
+    pairs: dict[str, dict[str, np.ndarray]] = {}
+    for tensor in reader.tensors:
+        base, _, suffix = tensor.name.rpartition(".")
+        if suffix not in ("lora_a", "lora_b") or base not in modules:
+            raise MapGPTError(f"{path}: tensor {tensor.name} matches no linear layer of this model ({arch})")
+        pairs.setdefault(modules[base], {})[suffix] = np.array(tensor.data, dtype=np.float32)
+    ranks = {p["lora_a"].shape[0] for p in pairs.values() if "lora_a" in p}
+    if len(ranks) != 1 or any(len(p) != 2 for p in pairs.values()):
+        raise MapGPTError(f"{path}: LoRA pairs incomplete or of several ranks ({sorted(ranks)})")
+    heads = config.num_attention_heads
+    kv_heads = getattr(config, "num_key_value_heads", None) or heads
+    state = {}
+    for name, p in pairs.items():
+        b = p["lora_b"]
+        if arch in _PERMUTED_QK and name.endswith(("q_proj", "k_proj")):
+            b = _unpermute(b, heads if name.endswith("q_proj") else kv_heads)
+        state[f"base_model.model.{name}.lora_A.weight"] = torch.from_numpy(p["lora_a"])
+        state[f"base_model.model.{name}.lora_B.weight"] = torch.from_numpy(np.ascontiguousarray(b))
+    alpha = float(reader.fields["adapter.lora.alpha"].contents())
+    peft_model = get_peft_model(model, LoraConfig(r=ranks.pop(), lora_alpha=alpha, lora_dropout=0.0,
+                                                  target_modules=sorted(pairs)))
+    result = set_peft_model_state_dict(peft_model, state)
+    if getattr(result, "unexpected_keys", None):
+        raise MapGPTError(f"{path}: peft did not take {', '.join(result.unexpected_keys[:3])}")
+    merged = peft_model.merge_and_unload()
+    merged.eval()
+    return merged
