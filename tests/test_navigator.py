@@ -266,7 +266,6 @@ def tiny_lora(tmp_path_factory):
     from transformers import AutoModelForCausalLM
 
     import tiny_gguf
-    from mapgpt_local.navigator.lora_gguf import export_lora
 
     root = tmp_path_factory.mktemp("lora")
     base = tiny_gguf.write_text_model(root / "tiny.gguf")
@@ -403,13 +402,16 @@ def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
 
 @pytest.mark.llama
 @pytest.mark.hf
-def test_the_shipped_navigator_answers_alike_in_both_backends(tmp_path):
-    """The registry's navigator: llama.cpp and transformers (through peft) with the
-    one LoRA GGUF give the same greedy constrained action and Thought on demo
-    prompts (the Distance digits may differ: llama.cpp's Q4_K_M kernels against the
-    dequantised weights in torch), and the adapter changes what the base model says."""
+def test_the_shipped_navigator_scores_alike_in_both_backends(tmp_path):
+    """The registry's navigator in llama.cpp and in transformers (peft, the same LoRA
+    GGUF): on demo prompts, the log-probabilities each gives the answer llama.cpp
+    generates differ far less between the backends than the adapter moves them (the
+    backends differ by llama.cpp's Q4_K_M kernels against the dequantised weights in
+    torch, enough to flip a near-tie, so greedy texts are not compared)."""
     require("llama_cpp", extra="llama")
-    require("torch", "transformers", "peft", "gguf", extra="train")
+    torch = require("torch", "transformers", "peft", "gguf", extra="train")
+    import numpy as np
+
     from mapgpt_local.llm import hf, llama_cpp
     from mapgpt_local.llm.base import CompletionRequest
     from mapgpt_local.llm.registry import ModelRegistry
@@ -417,17 +419,37 @@ def test_the_shipped_navigator_answers_alike_in_both_backends(tmp_path):
     rows = make_demo_data(tmp_path / "d", "--variants", "map", "--detour", "0", "--limit", "12")
     chosen = [r for r in rows if r["step"] == 1][:3]
     registry = ModelRegistry.load()
-    backends = [llama_cpp.load(registry.resolve("gemma3-270m-nav", "llama-cpp")),
-                hf.load(registry.resolve("gemma3-270m-nav-hf", "transformers"))]
+    nav = llama_cpp.load(registry.resolve("gemma3-270m-nav", "llama-cpp"))
     base = llama_cpp.load(registry.resolve("gemma3-270m", "llama-cpp"))
-    changed = 0
+    torch_nav = hf.load(registry.resolve("gemma3-270m-nav-hf", "transformers"))
+
+    def llama_logprobs(backend, prompt, answer):
+        seq = backend.sequence
+        seq.keep(0)
+        seq.evaluate(prompt)
+        out = []
+        for token in answer:
+            logits = seq.logits().astype(np.float64)
+            out.append(logits[token] - np.logaddexp.reduce(logits))
+            seq.step(token)
+        return np.array(out)
+
+    def torch_logprobs(prompt, answer):
+        with torch.no_grad():
+            logits = torch_nav.engine.model_obj(input_ids=torch.tensor([prompt + answer])).logits[0].double()
+        lp = torch.log_softmax(logits, -1)[len(prompt) - 1: -1]
+        return lp[torch.arange(len(answer)), torch.tensor(answer)].numpy()
+
     for row in chosen:
         request = CompletionRequest(row["messages"][0]["content"], row["messages"][1]["content"],
                                     AnswerConstraint(labels=tuple(row["labels"]), thought_chars=1000,
                                                      planning_chars=600), max_tokens=1000)
-        answers = [b.complete(request).text for b in backends]
-        parsed = [parse_answer(a, list(row["labels"])) for a in answers]
-        assert parsed[0].ok and parsed[1].ok
-        assert parsed[0].action == parsed[1].action and parsed[0].thought == parsed[1].thought, answers
-        changed += base.complete(request).text != answers[0]
-    assert changed == len(chosen)
+        text = nav.complete(request).text
+        assert parse_answer(text, list(row["labels"])).ok
+        engine = nav.engine
+        prompt = engine.tokenize(engine.chat_prompt(request.system, request.user))
+        answer = torch_nav.engine.tokenizer(text, add_special_tokens=False)["input_ids"]
+        with_adapter = llama_logprobs(nav, prompt, answer)
+        across = np.abs(with_adapter - torch_logprobs(prompt, answer)).mean()
+        adapter_effect = np.abs(with_adapter - llama_logprobs(base, prompt, answer)).mean()
+        assert adapter_effect > 0.5 and across < 0.1 * adapter_effect, (across, adapter_effect)
