@@ -27,6 +27,14 @@ def folder_digests(folder: Path) -> dict[str, str]:
     return {p.name: file_digest(p) for p in sorted(Path(folder).iterdir()) if p.is_file()}
 
 
+def path_digest(path: Path) -> str:
+    """sha256 of a file, or of a folder's file digests (a model or adapter may be either)."""
+    path = Path(path)
+    if path.is_dir():
+        return hashlib.sha256(json.dumps(folder_digests(path)).encode()).hexdigest()
+    return file_digest(path)
+
+
 def _resolved_model(args) -> tuple[str | None, str | None]:
     """The model file (or folder) a run uses and a digest of its contents."""
     if args.agent != "mapgpt" or args.backend in ("rule", "scripted", "openai"):
@@ -34,9 +42,7 @@ def _resolved_model(args) -> tuple[str | None, str | None]:
     from .llm.registry import ModelRegistry
 
     path = ModelRegistry.load().resolve(args.model, backend=args.backend).locate()
-    if path.is_dir():
-        return str(path.resolve()), hashlib.sha256(json.dumps(folder_digests(path)).encode()).hexdigest()
-    return str(path.resolve()), file_digest(path)
+    return str(path.resolve()), path_digest(path)
 
 
 def _resolved_lora(args) -> Path | None:
@@ -76,8 +82,7 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["mmproj_digest"] = file_digest(args.mmproj) if args.mmproj else None
         lora = _resolved_lora(args)
         config["lora_path"] = str(Path(lora).resolve()) if lora else None
-        config["lora_digest"] = (file_digest(lora) if Path(lora).is_file() else
-                                 hashlib.sha256(json.dumps(folder_digests(lora)).encode()).hexdigest()) if lora else None
+        config["lora_digest"] = path_digest(lora) if lora else None
         config["script_digest"] = file_digest(args.script) if args.script else None
         if agent is not None:
             config["context_size"] = agent.backend.context_size

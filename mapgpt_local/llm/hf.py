@@ -296,9 +296,13 @@ def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, 
     lora = lora or spec.lora_path()
     if lora is not None:
         model = with_adapter(model, Path(lora))
-    ctx = n_ctx or spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
-    engine = TransformersEngine(model, tokenizer, processor, spec.name, ctx, grammar_dir)
+    engine = TransformersEngine(model, tokenizer, processor, spec.name, context_size(spec, model, n_ctx), grammar_dir)
     return LocalBackend(engine, engine.sequence, action_scores)
+
+
+def context_size(spec: ModelSpec, model, n_ctx: int | None = None) -> int:
+    """``--n-ctx``, else the registry entry's, else the model's own limit."""
+    return n_ctx or spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
 
 
 def with_adapter(model, path: Path):
@@ -328,8 +332,7 @@ def load_for_training(spec: ModelSpec):
     tokenizes prompts exactly as this backend's run does."""
     path = spec.locate()
     model, tokenizer, _ = load_model(path, spec.gguf, images=False)
-    ctx = spec.context_size or getattr(model.config, "max_position_embeddings", 4096)
-    return model, TransformersEngine(model, tokenizer, None, spec.name, ctx)
+    return model, TransformersEngine(model, tokenizer, None, spec.name, context_size(spec, model))
 
 
 _BYTE_TOKEN = re.compile(r"^<0x([0-9A-Fa-f]{2})>$")

@@ -30,7 +30,6 @@ class LabelledState:
     target: str
     images: tuple[str, ...]
     executed: str  # expert, detour, student or forced
-    executed_action: str
     labels: tuple[str, ...]  # the option letters on offer
     executed_answer: str  # the answer the agent acted on (the target when the expert acted)
 
@@ -115,8 +114,7 @@ class TeacherBackend:
                 text = self._render(expert_answer(graph, episode, step.viewpoint, step.options, chosen, **bounds))
         self.labelled.append(LabelledState(request.system, request.user, target,
                                            tuple(str(p) for _, p in request.images), executed,
-                                           _action_of(text, step.options), tuple(o.label for o in step.options),
-                                           text))
+                                           tuple(o.label for o in step.options), text))
         return Completion(text, 0, 0, 0.0)
 
 
@@ -125,12 +123,6 @@ def _forced(options: tuple[OfferedOption, ...], force: str, episode_id: str) -> 
         if (force == STOP and o.kind == "stop") or (force != STOP and o.kind == "move" and o.viewpoint == force):
             return o
     raise MapGPTError(f"episode {episode_id}: the replayed action {force!r} is not among this variant's options")
-
-
-def _action_of(text: str, options) -> str:
-    from ..mapgpt.parse import parse_answer
-
-    return parse_answer(text, [o.label for o in options]).action or ""
 
 
 def forbidden_scans(data) -> set[str]:

@@ -24,7 +24,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 from ..errors import MapGPTError
-from ..identity import file_digest
+from ..identity import file_digest, path_digest
 from .make_data import read_rows
 
 LORA_TARGETS = ("q_proj", "k_proj", "v_proj", "o_proj", "gate_proj", "up_proj", "down_proj")
@@ -382,17 +382,8 @@ def plot_losses(history: History, path: Path) -> None:
 
 def settings_for(data: Path, model_path: Path, **kwargs) -> TrainSettings:
     data = Path(data)
-    digest = file_digest(model_path) if model_path.is_file() else _folder_digest(model_path)
     return TrainSettings(data=str(data.resolve()), data_sha256=file_digest(data), model=str(model_path),
-                         model_sha256=digest, **kwargs)
-
-
-def _folder_digest(folder: Path) -> str:
-    import hashlib
-
-    from ..identity import folder_digests
-
-    return hashlib.sha256(json.dumps(folder_digests(folder)).encode()).hexdigest()
+                         model_sha256=path_digest(model_path), **kwargs)
 
 
 def set_threads(threads: int | None) -> None:
