@@ -147,3 +147,21 @@ def test_a_skybox_made_from_a_rendered_view_renders_that_view_again():
     inner = (slice(4, height - 4), slice(4, width - 4))  # the border texels mix in what the view did not see
     assert np.abs(again[inner] - view[inner]).max() < 0.05
     assert np.abs(view[inner]).max() > 0.5  # the picture is not flat
+
+
+def test_uint8_faces_render_the_float_picture_rounded():
+    """The uint8 path (uint8 texel planes, float32 weights, rounding by truncation of
+    +0.5) gives the float path's picture to within one level, rotated pose, every view row."""
+    rng = np.random.default_rng(5)
+    faces = rng.integers(0, 256, size=(6, 64, 64, 3), dtype=np.uint8)
+    renderer = skybox.SkyboxRenderer(skybox.ViewCamera(80, 60))
+    rotation = random_rotation(7)
+    views = [0, 5, 13, 22, 30, 35]
+    exact = renderer.render(faces.astype(np.float64), rotation, views=views)
+    fast = renderer.render(faces, rotation, views=views)
+    for index in views:
+        assert fast[index].dtype == np.uint8
+        difference = fast[index].astype(int) - np.rint(exact[index])
+        assert np.abs(difference).max() <= 1
+        assert (difference != 0).mean() < 0.01  # rounded, not truncated: float32 against float64 only
+    assert len({fast[i].tobytes() for i in views}) == len(views)  # the views differ
