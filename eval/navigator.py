@@ -1,6 +1,6 @@
 """The trained navigator: its learning curve on held-out train scans, and val-unseen.
 
-    python eval/navigator.py curve --train DIR [--episodes 50] [--output FILE] [-- RUN FLAGS]
+    python eval/navigator.py curve --train DIR [--episodes 50] [--paired-with RUN ...] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
                                      [--tasks r2r,reverie] [--output FILE] [-- RUN FLAGS]
 
@@ -82,13 +82,16 @@ def curve(args) -> list[str]:
               "--sample", str(args.episodes), "--seed", "0", *args.extra]
     rows = ["| step | training samples | SR | OSR | SPL | NE | validation loss | s/step | code |",
             "|---|---|---|---|---|---|---|---|---|"]
+    dirs = []
     if not args.no_base:
-        base = run(select, args.runs_dir / "curve" / "step-00000")
+        dirs.append(args.runs_dir / "curve" / "step-00000")
+        base = run(select, dirs[-1])
         rows.append(f"| 0 (base model) | 0 | {base['sr']:.1f} | {base['osr']:.1f} | {base['spl']:.1f} | "
                     f"{base['ne']:.2f} | | {base.get('seconds_per_step', 0):.2f} | {base['code']} |")
     for snap in snapshots:
         step = int(snap.name.split("-")[1])
-        m = run([*select, "--lora", str(export(snap))], args.runs_dir / "curve" / snap.name)
+        dirs.append(args.runs_dir / "curve" / snap.name)
+        m = run([*select, "--lora", str(export(snap))], dirs[-1])
         loss = history.get(step)
         rows.append(f"| {step} | {step * settings['batch']} | {m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | "
                     f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} | "
@@ -99,9 +102,15 @@ def curve(args) -> list[str]:
             f"{trained['seconds'] / 3600:.2f} h of wall time at the last checkpoint "
             f"({3600 * len(trained['steps']) * settings['batch'] / max(trained['seconds'], 1):.0f} samples/h, "
             "validation included).")
+    paired = []
+    if args.paired_with:
+        # earlier runs (another --episodes, another runs dir) beside these, on the episodes all of them finished
+        report = build_report(sorted([*args.paired_with, *dirs], key=lambda d: d.name), samples=2000, seed=0)
+        paired = [f"Paired with {', '.join(f'`{d}`' for d in args.paired_with)} (`mapgpt-local report` of these "
+                  f"runs in step order, differences against the first):", "", render_markdown(report), ""]
     return [cost, "", f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
             f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
-            f"rank {settings['rank']}, variant {settings['variant']}).", "", *rows, ""]
+            f"rank {settings['rank']}, variant {settings['variant']}).", "", *rows, "", *paired]
 
 
 def compare(args) -> list[str]:
@@ -136,6 +145,8 @@ def main() -> int:
     parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--no-base", action="store_true", help="curve: leave out the base model's row")
+    parser.add_argument("--paired-with", type=Path, nargs="+", default=[], metavar="RUN",
+                        help="curve: earlier run directories to report beside these, paired on their common episodes")
     parser.add_argument("--map-adapter", type=Path)
     parser.add_argument("--nomap-adapter", type=Path)
     parser.add_argument("--sample", type=int, default=216)
