@@ -163,6 +163,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--alpha", type=POSITIVE, default=16, help="LoRA alpha (scale alpha/rank)")
     tr.add_argument("--precision", default="float32", choices=["float32", "bfloat16"], help="bfloat16: CPU autocast")
     tr.add_argument("--max-rows", type=POSITIVE, default=None, help="train on the first N rows (by id) only")
+    tr.add_argument("--decision-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
+                    help="loss weight of the tokens that make the choice (the chosen place's number, the action "
+                         "letter); every other answer token weighs 1")
     tr.add_argument("--seed", type=SEED, default=0)
     tr.add_argument("--checkpoint-every", type=POSITIVE, default=25, help="steps between checkpoints (and validations)")
     tr.add_argument("--val-rows", type=bounded(int, 0), default=16, help="held-out rows for the validation loss")
@@ -345,7 +348,8 @@ def cmd_train(args) -> int:
     path = spec.locate()
     settings = training.settings_for(data, path, variant=args.variant, seed=args.seed, steps=args.steps,
                                      batch=args.batch, lr=args.lr, rank=args.rank, alpha=args.alpha,
-                                     precision=args.precision, max_rows=args.max_rows)
+                                     precision=args.precision, max_rows=args.max_rows,
+                                     decision_weight=args.decision_weight)
     training.check_settings(args.output, settings)  # a mismatch is refused before the model loads
     training.set_threads(args.threads)
     model, engine = hf.load_for_training(spec)

@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 from mapgpt_local.cli import main
+from mapgpt_local.errors import MapGPTError
 from mapgpt_local.decoding.constraint import AnswerConstraint, render_regex
 from mapgpt_local.mapgpt.parse import parse_answer
 from mapgpt_local.navigator.expert import clauses_done, instruction_clauses, plain_text
@@ -189,7 +190,8 @@ def test_cached_prefix_loss_equals_the_full_forward(tiny):
     model, engine = _load(model_dir)
     samples = encode(load_rows(data / "train.jsonl", "map")[:3], engine)
     assert shared_prefix(samples) > 16
-    loss, n = AnswerLoss(model).batch(samples, backward=False)
+    got = AnswerLoss(model).batch(samples, backward=False)
+    loss, n = got.loss, got.tokens
     want = 0.0
     with torch.no_grad():
         for s in samples:
@@ -198,6 +200,71 @@ def test_cached_prefix_loss_equals_the_full_forward(tiny):
             want += float(torch.nn.functional.cross_entropy(at, torch.tensor(s.target), reduction="sum"))
     assert n == sum(len(s.target) for s in samples)
     assert loss == pytest.approx(want, rel=1e-4)
+
+
+def test_decision_spans_are_the_chosen_place_and_the_action_letter():
+    from mapgpt_local.navigator.train import decision_spans, tokens_in
+
+    text = ("Thought: Next: 'walk past the table'. So I turn left to Place 12: <table>.\nDistance: 3.0 m\n"
+            "New Planning: turn left to Place 12, then 'stop'.\nAction: C")
+    places, letter = decision_spans(text)
+    assert [text[a:b] for a, b in places] == ["12", "12"] and text[slice(*letter)] == "C"
+    as_json = '{"Thought": "So I go up to Place 3.", "New Planning": "Place 3, then stop.", "Action": "AB"}'
+    places, letter = decision_spans(as_json)
+    assert [as_json[a:b] for a, b in places] == ["3", "3"] and as_json[slice(*letter)] == "AB"
+    with pytest.raises(MapGPTError, match="no action letter"):
+        decision_spans("Thought: nothing chosen")
+    assert tokens_in([(0, 3), (3, 5), (5, 9)], [(4, 6)]) == (1, 2)
+
+
+def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
+    """The choice's tokens are the place number and the letter, their summed loss is
+    the full forward's there, the teacher-forced action accuracy counts the rows whose
+    letter is the argmax, and W weighs them: the gradient at W is
+    (grad sum_all + (W-1) grad sum_choice) / (T + (W-1) D), from the gradients at 1 and 3."""
+    import torch
+
+    from mapgpt_local.navigator.train import AnswerLoss, attach_lora, encode, load_rows, settings_for, trainable
+
+    model_dir, data = tiny
+    model, engine = _load(model_dir)
+    rows = load_rows(data / "train.jsonl", "map")[:2]
+    samples = encode(rows, engine)
+    for row, s in zip(rows, samples):
+        assert engine.tokenizer.decode([s.target[i] for i in s.action]).strip() == row["target"].rsplit("Action: ", 1)[1]
+        place = re.search(r"Place (\d+)", row["target"]).group(1)
+        assert place in engine.tokenizer.decode([s.target[i] for i in s.decision if i not in s.action])
+    settings = settings_for(data / "train.jsonl", Path(model_dir), rank=4)
+    torch.manual_seed(0)
+    model = attach_lora(model, settings)
+    with torch.no_grad():  # a nonzero adapter, so every LoRA weight has a gradient
+        for p in trainable(model):
+            p.normal_(0, 0.05)
+
+    def grads(weight):
+        got = AnswerLoss(model, decision_weight=weight).batch(samples, backward=True)
+        out = [p.grad.clone() for p in trainable(model)]
+        model.zero_grad(set_to_none=True)
+        return got, out
+
+    want_choice, right = 0.0, 0
+    with torch.no_grad():
+        for s in samples:
+            logits = model(input_ids=torch.tensor([list(s.prompt) + list(s.target)])).logits[0][len(s.prompt) - 1: -1]
+            ce = torch.nn.functional.cross_entropy(logits, torch.tensor(s.target), reduction="none")
+            want_choice += float(ce[list(s.decision)].sum())
+            right += all(int(logits[i].argmax()) == s.target[i] for i in s.action)
+    got, g1 = grads(1.0)
+    _, g3 = grads(3.0)
+    _, g5 = grads(5.0)
+    T, D = got.tokens, got.decision_tokens
+    assert D == sum(len(s.decision) for s in samples) and 0 < D < T
+    assert got.decision_loss == pytest.approx(want_choice, rel=1e-4) and got.actions_right == right and got.rows == 2
+    for a1, a3, a5 in zip(g1, g3, g5):
+        every = a1 * T
+        choice = (a3 * (T + 2 * D) - every) / 2
+        assert torch.allclose(a5, (every + 4 * choice) / (T + 4 * D), rtol=1e-3, atol=1e-6)
+    assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g1, g5))
 
 
 def _train(model_dir, data, out, *extra):

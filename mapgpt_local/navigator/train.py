@@ -2,6 +2,9 @@
 
 The loss is the answer tokens' cross-entropy only, and the output layer (most of a
 small model's weights: Gemma 3's 262k rows) is applied only at those positions.
+Of an answer's ~100 tokens only a few make the choice (the chosen place's number and
+the action letter; the rest mostly restate the instruction): ``decision_weight``
+scales their share of the loss.
 The prompt prefix the rows of a batch share (the task description) is evaluated
 once per batch without gradient and its cache reused by every row, so most of each
 prompt costs one forward pass per batch instead of a forward and backward per row.
@@ -18,6 +21,7 @@ import copy
 import json
 import os
 import random
+import re
 import shutil
 import time
 from dataclasses import asdict, dataclass, field
@@ -49,6 +53,7 @@ class TrainSettings:
     targets: tuple[str, ...] = LORA_TARGETS
     precision: str = "float32"  # or bfloat16 (autocast)
     max_rows: int | None = None
+    decision_weight: float = 1.0  # the loss weight of the choice's tokens (decision_spans), the rest 1
 
 
 @dataclass(frozen=True)
@@ -56,6 +61,22 @@ class Sample:
     id: str
     prompt: tuple[int, ...]
     target: tuple[int, ...]
+    decision: tuple[int, ...] = ()  # indices into target of the choice's tokens
+    action: tuple[int, ...] = ()  # indices into target of the action letter's tokens
+
+
+@dataclass
+class BatchLoss:
+    """Summed cross-entropies of a batch: all answer tokens (``loss``/``tokens``, the
+    unweighted figure the loss curve shows), the choice's tokens, and how many rows'
+    action letters were the argmax at every one of their tokens (teacher-forced)."""
+
+    loss: float = 0.0
+    tokens: int = 0
+    decision_loss: float = 0.0
+    decision_tokens: int = 0
+    actions_right: int = 0
+    rows: int = 0
 
 
 @dataclass
@@ -94,16 +115,41 @@ def shared_prefix(samples: list[Sample]) -> int:
     return max(n, 0)
 
 
+_PLACE_NUMBER = re.compile(r"\bPlace (\d+)")
+_ACTION_LETTER = re.compile(r'(?:^Action: ?|"Action": ")([A-Z]+)', re.M)
+
+
+def decision_spans(target: str) -> tuple[list[tuple[int, int]], tuple[int, int]]:
+    """Character spans of an answer's choice: the place numbers its texts name (the
+    expert's texts name only the chosen place) and, apart, the last action letter."""
+    letters = list(_ACTION_LETTER.finditer(target))
+    if not letters:
+        raise MapGPTError(f"no action letter in the target {target[-80:]!r}")
+    return [m.span(1) for m in _PLACE_NUMBER.finditer(target)], letters[-1].span(1)
+
+
+def tokens_in(offsets: list[tuple[int, int]], spans: list[tuple[int, int]]) -> tuple[int, ...]:
+    """The indices of the tokens (by character offsets) that overlap any span."""
+    return tuple(i for i, (a, b) in enumerate(offsets) if any(a < end and start < b for start, end in spans))
+
+
 def encode(rows: list[dict], engine) -> list[Sample]:
     """Rows as token ids: the prompt as the run renders it (chat template included),
     the answer as the model would generate it, then the end-of-turn token."""
     end = end_token(engine.tokenizer)
+    if not getattr(engine.tokenizer, "is_fast", False):
+        raise MapGPTError("training needs a fast tokenizer (its character offsets locate the answer's choice)")
     samples = []
     for row in rows:
         system, user = _messages(row)
         prompt = engine.tokenize(engine.chat_prompt(system, user))
-        target = engine.tokenizer(row["target"], add_special_tokens=False)["input_ids"] + [end]
-        samples.append(Sample(row["id"], tuple(prompt), tuple(target)))
+        answer = engine.tokenizer(row["target"], add_special_tokens=False, return_offsets_mapping=True)
+        places, letter = decision_spans(row["target"])
+        action = tokens_in(answer["offset_mapping"], [letter])
+        if not action:
+            raise MapGPTError(f"row {row['id']}: no token of its target holds the action letter")
+        decision = tuple(sorted(set(tokens_in(answer["offset_mapping"], places)) | set(action)))
+        samples.append(Sample(row["id"], tuple(prompt), tuple(answer["input_ids"]) + (end,), decision, action))
     return samples
 
 
@@ -130,7 +176,7 @@ class AnswerLoss:
     """Cross-entropy of the answer tokens of a batch, with the shared prefix's cache
     computed once without gradient."""
 
-    def __init__(self, model, precision: str = "float32"):
+    def __init__(self, model, precision: str = "float32", decision_weight: float = 1.0):
         import torch
 
         self.torch = torch
@@ -140,6 +186,7 @@ class AnswerLoss:
         self.head = inner.get_output_embeddings()
         self.softcap = getattr(inner.config, "final_logit_softcapping", None)
         self.precision = precision
+        self.decision_weight = decision_weight
         import inspect
 
         # the cache keyword was renamed in transformers 5
@@ -154,18 +201,24 @@ class AnswerLoss:
             logits = self.torch.tanh(logits / self.softcap) * self.softcap
         return logits
 
-    def batch(self, samples: list[Sample], *, backward: bool) -> tuple[float, int]:
-        """(summed loss, answer tokens); with ``backward`` the gradients of the
+    def _weights(self, sample: Sample):
+        w = self.torch.ones(len(sample.target))
+        if self.decision_weight != 1.0 and sample.decision:
+            w[list(sample.decision)] = self.decision_weight
+        return w
+
+    def batch(self, samples: list[Sample], *, backward: bool) -> BatchLoss:
+        """The batch's summed losses; with ``backward`` the gradients of the weighted
         token-mean loss are accumulated into the model."""
         torch = self.torch
-        total_tokens = sum(len(s.target) for s in samples)
+        total_weight = float(sum(self._weights(s).sum() for s in samples))
         p = shared_prefix(samples)
         prefix_cache = None
         if p > 0:
             with torch.no_grad(), self._autocast():
                 out = self.decoder(input_ids=torch.tensor([samples[0].prompt[:p]]), use_cache=True)
                 prefix_cache = out.get("cache") or out.get("past_key_values")
-        total = 0.0
+        result = BatchLoss(rows=len(samples))
         for s in samples:
             full = list(s.prompt) + list(s.target)
             ids = torch.tensor([full[p:-1]])
@@ -175,11 +228,20 @@ class AnswerLoss:
                                       **{self.cache_kwarg: cache}).last_hidden_state[0]
                 first = len(s.prompt) - 1 - p
                 logits = self._logits(hidden[first:])
-                loss = torch.nn.functional.cross_entropy(logits, torch.tensor(s.target), reduction="sum")
+                target = torch.tensor(s.target)
+                per_token = torch.nn.functional.cross_entropy(logits, target, reduction="none")
             if backward:
-                (loss / total_tokens).backward()
-            total += float(loss.detach())
-        return total, total_tokens
+                ((per_token * self._weights(s)).sum() / total_weight).backward()
+            per_token = per_token.detach()
+            result.loss += float(per_token.sum())
+            result.tokens += len(s.target)
+            if s.decision:
+                result.decision_loss += float(per_token[list(s.decision)].sum())
+                result.decision_tokens += len(s.decision)
+            if s.action:
+                picked = logits.detach()[list(s.action)].argmax(-1)
+                result.actions_right += bool((picked == target[list(s.action)]).all())
+        return result
 
 
 def trainable(model):
@@ -239,7 +301,10 @@ def check_settings(output: Path, settings: TrainSettings) -> None:
     path = output / "settings.json"
     mine = json.loads(json.dumps(asdict(settings)))
     if path.is_file():
-        theirs = json.loads(path.read_text())
+        # a field added since that run was written holds its default there
+        defaults = json.loads(json.dumps(asdict(TrainSettings(data="", data_sha256="", model="", model_sha256=""))))
+        theirs = {**{k: v for k, v in defaults.items() if k not in ("data", "data_sha256", "model", "model_sha256")},
+                  **json.loads(path.read_text())}
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         if diff:
             raise MapGPTError(f"{output} holds a training run with other settings ({', '.join(diff)}): "
@@ -274,7 +339,7 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     torch.manual_seed(settings.seed)
     model = attach_lora(model, settings)
     optimizer = torch.optim.AdamW(trainable(model), lr=settings.lr, weight_decay=0.0)
-    loss_fn = AnswerLoss(model, settings.precision)
+    loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight)
     step, history = 0, History()
     resumed = _read_checkpoint(output)
     if resumed is not None:
@@ -296,7 +361,8 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
             batch = [samples[i] for i in batch_rows(len(samples), settings.batch, step, settings.seed)]
             model.train()
             optimizer.zero_grad(set_to_none=True)
-            loss_sum, n_tokens = loss_fn.batch(batch, backward=True)
+            got = loss_fn.batch(batch, backward=True)
+            loss_sum, n_tokens = got.loss, got.tokens
             optimizer.step()
             step += 1
             seconds = time.monotonic() - t0
@@ -313,8 +379,11 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
                 if val and (step % checkpoint_every == 0 or step == settings.steps):
                     model.eval()
                     with torch.no_grad():
-                        vs, vn = loss_fn.batch(val, backward=False)
-                    history.validation.append({"step": step, "loss": vs / vn})
+                        got = loss_fn.batch(val, backward=False)
+                    history.validation.append({
+                        "step": step, "loss": got.loss / got.tokens,
+                        "decision_loss": got.decision_loss / got.decision_tokens if got.decision_tokens else None,
+                        "action_accuracy": got.actions_right / got.rows})
                 history.seconds += time.monotonic() - started
                 started = time.monotonic()
                 _write_checkpoint(output, model, optimizer, step, history)
