@@ -29,8 +29,9 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
-from mapgpt_local.report import build_report, render_markdown  # noqa: E402
+from mapgpt_local.report import build_report, render_markdown, resample_indices  # noqa: E402
 
 
 def run(args: list[str], run_dir: Path) -> dict:
@@ -43,6 +44,22 @@ def run(args: list[str], run_dir: Path) -> dict:
     metrics = json.loads((run_dir / "metrics.json").read_text())
     metrics["code"] = describe(json.loads((run_dir / "config.json").read_text()).get("code"))
     return metrics
+
+
+def choice_cells(run_dir: Path, samples: int = 2000, seed: int = 0) -> str:
+    """The share of decisions that were the expert's with its 95% interval over
+    episodes, and the chance figure in the same states (two table cells)."""
+    import numpy as np
+
+    choices = run_choices(run_dir)
+    if not choices:
+        return " | "
+    r = np.array([c.expert for c in choices], float)
+    m = np.array([c.decisions for c in choices], float)
+    chance = sum(c.by_chance for c in choices) / m.sum()
+    idx = resample_indices(len(m), samples, seed)
+    low, high = np.percentile(100 * r[idx].sum(1) / np.maximum(m[idx].sum(1), 1), [2.5, 97.5])
+    return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f}"
 
 
 def export(snapshot: Path) -> Path:
@@ -71,31 +88,44 @@ def curve(args) -> list[str]:
     if not held:
         sys.exit(f"{data_dir} has no held-out scans (make-data --holdout-scans K)")
     history = {}
-    for source in (train_dir / "checkpoint" / "history.json",):
-        if source.is_file():
-            history = {v["step"]: v["loss"] for v in json.loads(source.read_text())["validation"]}
+    source = train_dir / "checkpoint" / "history.json"
+    if source.is_file():
+        history = {v["step"]: v for v in json.loads(source.read_text())["validation"]}
     snapshots = sorted((train_dir / "snapshots").glob("step-*"))
     if args.steps:
         wanted = {int(s) for s in args.steps.split(",")}
         snapshots = [s for s in snapshots if int(s.name.split("-")[1]) in wanted]
     select = ["--dataset", "r2r", "--data-dir", str(args.data_dir), "--split", "train", "--scans", ",".join(held),
               "--sample", str(args.episodes), "--seed", "0", *args.extra]
-    rows = ["| step | training samples | SR | OSR | SPL | NE | validation loss | s/step | code |",
-            "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| step | training samples | SR | OSR | SPL | NE | expert's choice % [95%] | by chance % "
+            "| validation loss | choice-token loss | letter right (teacher-forced) | s/step | code |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def cells(m: dict, run_dir: Path) -> str:
+        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_dir)}"
+
+    def fmt(value, digits=3):
+        return "" if value is None else f"{value:.{digits}f}"
+
     dirs = []
     if not args.no_base:
         dirs.append(args.runs_dir / "curve" / "step-00000")
         base = run(select, dirs[-1])
-        rows.append(f"| 0 (base model) | 0 | {base['sr']:.1f} | {base['osr']:.1f} | {base['spl']:.1f} | "
-                    f"{base['ne']:.2f} | | {base.get('seconds_per_step', 0):.2f} | {base['code']} |")
+        rows.append(f"| 0 (base model) | 0 | {cells(base, dirs[-1])} | | | | "
+                    f"{base.get('seconds_per_step', 0):.2f} | {base['code']} |")
+    for label, flags in (("rule (word overlap)", ["--backend", "rule"]), ("random", ["--agent", "random"])):
+        out = args.runs_dir / "curve" / label.split(" ")[0]
+        m = run([*select[:select.index("--seed") + 2], *flags], out)  # the model's flags are not theirs
+        rows.append(f"| {label} | | {cells(m, out)} | | | | | {m['code']} |")
     for snap in snapshots:
         step = int(snap.name.split("-")[1])
         dirs.append(args.runs_dir / "curve" / snap.name)
         m = run([*select, "--lora", str(export(snap))], dirs[-1])
-        loss = history.get(step)
-        rows.append(f"| {step} | {step * settings['batch']} | {m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | "
-                    f"{m['ne']:.2f} | {'' if loss is None else f'{loss:.3f}'} | {m.get('seconds_per_step', 0):.2f} | "
-                    f"{m['code']} |")
+        val = history.get(step, {})
+        letters = val.get("action_accuracy")
+        rows.append(f"| {step} | {step * settings['batch']} | {cells(m, dirs[-1])} | {fmt(val.get('loss'))} | "
+                    f"{fmt(val.get('decision_loss'))} | {'' if letters is None else f'{100 * letters:.0f}%'} | "
+                    f"{m.get('seconds_per_step', 0):.2f} | {m['code']} |")
     trained = json.loads((train_dir / "checkpoint" / "history.json").read_text()) \
         if (train_dir / "checkpoint" / "history.json").is_file() else {"steps": [], "seconds": 0, "pieces": 0}
     cost = (f"Training so far: {len(trained['steps'])} of {settings['steps']} steps in {trained['pieces']} piece(s), "
@@ -108,9 +138,16 @@ def curve(args) -> list[str]:
         report = build_report(sorted([*args.paired_with, *dirs], key=lambda d: d.name), samples=2000, seed=0)
         paired = [f"Paired with {', '.join(f'`{d}`' for d in args.paired_with)} (`mapgpt-local report` of these "
                   f"runs in step order, differences against the first):", "", render_markdown(report), ""]
+    weight = settings.get("decision_weight", 1.0)
     return [cost, "", f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
             f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
-            f"rank {settings['rank']}, variant {settings['variant']}).", "", *rows, "", *paired]
+            f"rank {settings['rank']}, variant {settings['variant']}, decision weight {weight:g}).", "",
+            "Expert's choice: the share of all decisions that took an option as short to the goal as the "
+            "expert's (stop only at the goal), interval over episodes; by chance: what a uniformly random pick "
+            "among the same options would get in the same states. Choice-token loss and letter right: on "
+            "the validation rows, the loss at the chosen place's number and the action letter, and the share "
+            "of rows whose action letter is the model's argmax given the expert's own text before it.", "",
+            *rows, "", *paired]
 
 
 def compare(args) -> list[str]:

@@ -60,6 +60,28 @@ def test_expert_labels_reproduce_the_shortest_path(tmp_path):
             assert metrics["spl"] == pytest.approx(want_spl)
 
 
+def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
+    """The expert's replayed answers are the expert's choice at every decision; the
+    rule's are not always, and chance lies strictly between."""
+    from mapgpt_local.navigator.agreement import run_choices
+
+    rows = make_demo_data(tmp_path / "data", "--detour", "0", "--variants", "map", "--stop-after", "0")
+    script = {}
+    for row in rows:
+        script.setdefault(row["episode"], []).append(row["target"])
+    (tmp_path / "script.json").write_text(json.dumps(script))
+    expert, rule = tmp_path / "expert", tmp_path / "rule"
+    assert cli("run", "--backend", "scripted", "--script", tmp_path / "script.json", "--output", expert,
+               "--stop-after", "0", "--quiet") == 0
+    assert cli("run", "--backend", "rule", "--output", rule, "--stop-after", "0", "--quiet") == 0
+    scored = run_choices(expert)
+    assert len(scored) == 21 and all(c.expert == c.decisions > 0 for c in scored)
+    assert 0 < sum(c.by_chance for c in scored) < sum(c.decisions for c in scored)
+    by_rule = run_choices(rule)
+    assert len(by_rule) == 21 and sum(c.expert for c in by_rule) < sum(c.decisions for c in by_rule)
+    assert run_choices(tmp_path / "nothing-logged") == []
+
+
 def test_training_prompts_are_the_prompts_run_sends(tmp_path):
     """The same states rendered by make-data and by run (replaying the executed
     answers): system and user messages equal byte for byte, in every variant."""
