@@ -3,6 +3,8 @@
     python eval/navigator.py curve --train DIR [--episodes 50] [--paired-with RUN ...] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
                                      [--tasks r2r,reverie] [--output FILE] [-- RUN FLAGS]
+    python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
+                                    [--output FILE] [-- RUN FLAGS]
 
 ``curve``: every snapshot of a training run (``DIR/snapshots/step-N``) exported to a
 LoRA GGUF and run on ``--episodes`` seeded episodes of the training data's held-out
@@ -11,7 +13,11 @@ with its validation loss beside it. ``compare``: R2R val-unseen (and REVERIE
 val-unseen, zero-shot transfer) with the base model, the trained model with the map,
 the no-map adapter on ``--no-map`` prompts, the trained model without the grammar,
 and the rule and random baselines, through ``mapgpt-local report`` (95% intervals,
-paired differences to the first row). Runs are kept under ``--runs-dir`` and resumed.
+paired differences to the first row). ``states``: each adapter (``base`` for none)
+answers the prompts of a make-data folder's held-out rows (train scans, the expert's
+own states, byte for byte the run's prompts) under the run's constraint, and is
+scored on whether its action is the expert's label: the same states for every
+adapter, so differences are paired. Runs are kept under ``--runs-dir`` and resumed.
 """
 
 from __future__ import annotations
@@ -60,6 +66,123 @@ def choice_cells(run_dir: Path, samples: int = 2000, seed: int = 0) -> str:
     idx = resample_indices(len(m), samples, seed)
     low, high = np.percentile(100 * r[idx].sum(1) / np.maximum(m[idx].sum(1), 1), [2.5, 97.5])
     return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f}"
+
+
+def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
+    """The held-out rows of ``variant``, the first ``rows`` in a seeded order fixed by
+    their ids (so any count is a prefix of a larger one)."""
+    import hashlib
+
+    from mapgpt_local.navigator.make_data import read_rows
+
+    held = [r for r in read_rows(data / "heldout.jsonl") if r["variant"] == variant]
+    if not held:
+        sys.exit(f"{data}/heldout.jsonl holds no {variant} rows (make-data --holdout-scans K)")
+    held.sort(key=lambda r: hashlib.sha256(r["id"].encode()).hexdigest())
+    return held[:rows] if rows else held
+
+
+def _option_labels(user: str) -> list[str]:
+    import ast
+    import re
+
+    line = re.search(r"^Action options \(step \d+\): (\[.*\])\s*$", user, re.M)
+    if line is None:
+        raise ValueError("a prompt without its Action options line")
+    return [o.split(".", 1)[0] for o in ast.literal_eval(line.group(1))]
+
+
+def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
+    """Each row's prompt answered as ``run`` with ``run_flags`` would answer it, one
+    JSON line per row in ``out`` (resumed; a file of other flags is refused)."""
+    from tqdm import tqdm
+
+    from mapgpt_local.cli import build_parser
+    from mapgpt_local.data import DataDir, demo_data_dir
+    from mapgpt_local.decoding.constraint import AnswerConstraint
+    from mapgpt_local.factory import build_agent
+    from mapgpt_local.identity import file_digest
+    from mapgpt_local.llm.base import CompletionRequest
+    from mapgpt_local.mapgpt.parse import parse_answer
+
+    args = build_parser().parse_args(["run", *run_flags])
+    header = {"run_flags": run_flags, "lora_sha256": file_digest(Path(args.lora)) if args.lora else None,
+              "code": code_version()}
+    done = {}
+    if out.is_file():
+        lines = out.read_text().splitlines()
+        if not lines or json.loads(lines[0]) != header:
+            sys.exit(f"{out} holds answers of other run flags or another adapter: remove it or use another --runs-dir")
+        done = {d["id"]: d for d in map(json.loads, lines[1:])}
+    else:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(header) + "\n")
+    todo = [r for r in rows if r["id"] not in done]
+    if todo:
+        # the prompts are the rows' own: the agent gives the backend and the constraint's bounds, its
+        # observer (of whatever data directory) is never asked
+        agent, _ = build_agent(args, DataDir(demo_data_dir()))
+        c = agent.config
+        with out.open("a") as sink:
+            for row in tqdm(todo, desc=out.stem, unit="state"):
+                roles = {m["role"]: m["content"] for m in row["messages"]}
+                labels = _option_labels(roles["user"])
+                constraint = None
+                if c.constrained:
+                    constraint = AnswerConstraint(labels=tuple(labels), planning=c.prompt.use_planning,
+                                                  response_format=c.prompt.response_format,
+                                                  thought_chars=c.thought_chars, distance_chars=c.distance_chars,
+                                                  planning_chars=c.planning_chars)
+                request = CompletionRequest(system=roles.get("system", ""), user=roles["user"], constraint=constraint,
+                                            max_tokens=c.max_tokens, temperature=c.temperature,
+                                            seed=c.seed + row["step"])
+                got = agent.backend.complete(request)
+                chosen = parse_answer(got.text, labels, c.prompt.response_format).action
+                expert = parse_answer(row["target"], labels, c.prompt.response_format).action
+                record = {"id": row["id"], "options": len(labels), "expert": expert, "chosen": chosen,
+                          "seconds": round(got.seconds, 3), "text": got.text}
+                sink.write(json.dumps(record) + "\n")
+                sink.flush()
+                done[row["id"]] = record
+    return [done[r["id"]] for r in rows]
+
+
+def states(args) -> list[str]:
+    import numpy as np
+
+    rows = heldout_states(args.data, args.variant, args.rows)
+    named = []
+    for item in args.adapter:
+        name, _, path = item.partition("=")
+        if not name or (name != "base" and not path):
+            sys.exit(f"--adapter {item!r}: give NAME=FILE.gguf (or base)")
+        named.append((name, Path(path) if path else None))
+    results = {}
+    for name, path in named:
+        flags = [*args.extra, *(["--lora", str(path)] if path else [])]
+        results[name] = answer_states(rows, flags, args.runs_dir / "states" / f"{name}.jsonl")
+    idx = resample_indices(len(rows), 2000, 0)
+    chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
+    first = None
+    table = ["| adapter | expert's choice % [95%] | paired difference to the first [95%] | s/decision |",
+             "|---|---|---|---|"]
+    for name, path in named:
+        hits = np.array([r["chosen"] == r["expert"] for r in results[name]], float)
+        low, high = np.percentile(100 * hits[idx].mean(1), [2.5, 97.5])
+        diff = ""
+        if first is None:
+            first = hits
+        else:
+            d = hits - first
+            dl, dh = np.percentile(100 * d[idx].mean(1), [2.5, 97.5])
+            diff = f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
+        seconds = np.mean([r["seconds"] for r in results[name]])
+        table.append(f"| {name} (`{path or 'no adapter'}`) | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | "
+                     f"{diff} | {seconds:.2f} |")
+    table.append(f"| uniformly random (expected) | {chance:.1f} | | |")
+    return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
+            f"the expert's own states), each answered once under the run's constraint; run flags "
+            f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label.", "", *table, ""]
 
 
 def export(snapshot: Path) -> Path:
@@ -176,7 +299,7 @@ def compare(args) -> list[str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("mode", choices=["curve", "compare"])
+    parser.add_argument("mode", choices=["curve", "compare", "states"])
     parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
     parser.add_argument("--train", type=Path, help="curve: the training run's folder")
     parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
@@ -184,6 +307,11 @@ def main() -> int:
     parser.add_argument("--no-base", action="store_true", help="curve: leave out the base model's row")
     parser.add_argument("--paired-with", type=Path, nargs="+", default=[], metavar="RUN",
                         help="curve: earlier run directories to report beside these, paired on their common episodes")
+    parser.add_argument("--data", type=Path, help="states: a make-data folder (its heldout.jsonl)")
+    parser.add_argument("--variant", default="map", help="states: the rows' variant")
+    parser.add_argument("--rows", type=int, default=None, help="states: the first N held-out rows (seeded order)")
+    parser.add_argument("--adapter", nargs="+", default=[], metavar="NAME=FILE",
+                        help="states: adapters to compare (base: none), the first is the reference")
     parser.add_argument("--map-adapter", type=Path)
     parser.add_argument("--nomap-adapter", type=Path)
     parser.add_argument("--sample", type=int, default=216)
@@ -200,6 +328,10 @@ def main() -> int:
         if not args.train:
             parser.error("curve needs --train DIR")
         body, title = curve(args), "The navigator's learning curve (held-out train scans)"
+    elif args.mode == "states":
+        if not (args.data and args.adapter):
+            parser.error("states needs --data DIR and --adapter NAME=FILE ...")
+        body, title = states(args), "The navigator's decisions in held-out expert states"
     else:
         if not args.map_adapter:
             parser.error("compare needs --map-adapter FILE")

@@ -1,0 +1,160 @@
+"""How much of the expert's choice can be read from what a prompt says: a linear probe.
+
+    python eval/probe_choices.py --data DIR [--variant map] [--epochs 60] [--output FILE]
+
+A softmax over each state's action options, scored by a linear model of plain
+features of the prompt text alone (the option's direction word crossed with the
+instruction's words and the step, the words its observation shares with the
+instruction, whether its place was visited, stop crossed with the step), trained on
+a make-data folder's ``train.jsonl`` and scored on its ``heldout.jsonl`` (train
+scans held out of training: never val-unseen). Beside it: a uniformly random pick,
+and always the first option. If the probe sits near chance, the prompts carry
+little of what the expert knows, and no model trained on them will choose much
+better; if it sits well above the navigator, the navigator has more to learn.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import hashlib
+import json
+import os
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
+from mapgpt_local.provenance import code_version, describe  # noqa: E402
+
+BUCKETS = 1 << 18
+DIRECTIONS = ("go up", "go down", "turn left", "turn right", "turn around", "go forward", "move back")
+WORD = re.compile(r"[a-z]+")
+
+
+def _prompt_parts(user: str) -> tuple[str, list[str], int, list[str]]:
+    """(instruction, trajectory places, step, option texts) of a MapGPT prompt."""
+    instruction = re.search(r"^Instruction: (.*)$", user, re.M)
+    trajectory = re.search(r"^Trajectory: (.*)$", user, re.M)
+    options = re.search(r"^Action options \(step (\d+)\): (\[.*\])\s*$", user, re.M)
+    if not (instruction and options):
+        raise ValueError("not a MapGPT prompt (no Instruction or Action options line)")
+    places = re.findall(r"Place (\d+)", trajectory.group(1)) if trajectory else []
+    return instruction.group(1), places, int(options.group(1)), ast.literal_eval(options.group(2))
+
+
+def option_features(instruction: str, visited: list[str], step: int, option: str) -> list[str]:
+    label_text = option.split(". ", 1)[1] if ". " in option else option
+    words = set(WORD.findall(instruction.lower()))
+    step_bucket = str(min(step, 4))
+    if label_text.strip().lower() == "stop":
+        return ["stop", f"stop|step{step_bucket}", *(f"stop|w:{w}" for w in words)]
+    direction = next((d for d in DIRECTIONS if label_text.startswith(d)), "other")
+    seen = WORD.findall(label_text.split(":", 1)[1].lower()) if ":" in label_text else []
+    nothing = "nothing recognisable" in label_text
+    place = re.search(r"Place (\d+)", label_text)
+    shared = len(words & set(seen)) if not nothing else 0
+    feats = [f"d:{direction}", f"d:{direction}|step{step_bucket}", f"shared:{min(shared, 3)}",
+             f"nothing:{nothing}", f"visited:{bool(place and place.group(1) in visited)}"]
+    feats += [f"d:{direction}|w:{w}" for w in words]
+    feats += [f"d:{direction}|step{step_bucket}|w:{w}" for w in words]
+    feats += [f"seen:{w}|w:{w}" for w in set(seen) & words]
+    return feats
+
+
+def _hash(feature: str) -> int:
+    return int.from_bytes(hashlib.blake2b(feature.encode(), digest_size=8).digest(), "little") % BUCKETS
+
+
+def states(rows: list[dict]) -> list[tuple[list[np.ndarray], int]]:
+    out = []
+    for row in rows:
+        user = next(m["content"] for m in row["messages"] if m["role"] == "user")
+        instruction, visited, step, options = _prompt_parts(user)
+        letter = re.search(r"Action: ?([A-Z]+)\s*$", row["target"]) or re.search(r'"Action": "([A-Z]+)"', row["target"])
+        labels = [o.split(".", 1)[0] for o in options]
+        if letter is None or letter.group(1) not in labels:
+            raise ValueError(f"row {row['id']}: its action letter is not one of its options")
+        feats = [np.array(sorted({_hash(f) for f in option_features(instruction, visited, step, o)}))
+                 for o in options]
+        out.append((feats, labels.index(letter.group(1))))
+    return out
+
+
+def fit(train, epochs: int, lr: float = 0.5, seed: int = 0) -> np.ndarray:
+    """Softmax regression over each state's options, by plain SGD in a seeded order
+    (no penalty: few epochs keep it from fitting the training states by heart)."""
+    w = np.zeros(BUCKETS)
+    rng = np.random.default_rng(seed)
+    for epoch in range(epochs):
+        rate = lr / (1 + epoch / 10)
+        for i in rng.permutation(len(train)):
+            feats, gold = train[i]
+            scores = np.array([w[f].sum() for f in feats])
+            p = np.exp(scores - scores.max())
+            p /= p.sum()
+            for k, f in enumerate(feats):
+                w[f] -= rate * (p[k] - (k == gold))
+    return w
+
+
+def accuracy(w: np.ndarray, data) -> tuple[float, float, float]:
+    """(probe, uniformly random, always the first option) shares of expert choices."""
+    right = sum(int(np.argmax([w[f].sum() for f in feats]) == gold) for feats, gold in data)
+    chance = sum(1 / len(feats) for feats, _ in data)
+    first = sum(gold == 0 for _, gold in data)
+    return right / len(data), chance / len(data), first / len(data)
+
+
+def interval(w: np.ndarray, data, samples: int = 2000, seed: int = 0) -> tuple[float, float]:
+    hits = np.array([int(np.argmax([w[f].sum() for f in feats]) == gold) for feats, gold in data], float)
+    idx = np.random.default_rng(seed).integers(0, len(hits), size=(samples, len(hits)))
+    low, high = np.percentile(hits[idx].mean(1), [2.5, 97.5])
+    return float(low), float(high)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
+    parser.add_argument("--variant", default="map")
+    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    started = time.time()
+    train_rows = [r for r in read_rows(args.data / "train.jsonl") if r["variant"] == args.variant]
+    held_rows = [r for r in read_rows(args.data / "heldout.jsonl") if r["variant"] == args.variant]
+    if not train_rows or not held_rows:
+        sys.exit(f"{args.data}: no {args.variant} rows in train.jsonl or heldout.jsonl")
+    train, held = states(train_rows), states(held_rows)
+    w = fit(train, args.epochs)
+    fit_acc = accuracy(w, train)[0]
+    probe, chance, first = accuracy(w, held)
+    low, high = interval(w, held)
+    lines = ["# How much of the expert's choice the prompt text gives away (a linear probe)", "",
+             f"- command: `python eval/probe_choices.py {' '.join(sys.argv[1:])}`",
+             f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
+             f"- code: {describe(code_version())}; date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
+             f"- data: `{args.data}` variant {args.variant}: {len(train)} training states, {len(held)} held-out "
+             f"states (train scans held out of training)", "",
+             "| picker | expert's choice on held-out states % |", "|---|---|",
+             f"| linear probe ({args.epochs} epochs; {100 * fit_acc:.1f}% on its own training states) | "
+             f"{100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |",
+             f"| uniformly random (expected) | {100 * chance:.1f} |",
+             f"| always the first option | {100 * first:.1f} |", ""]
+    text = "\n".join(lines)
+    if args.output:
+        args.output.write_text(text)
+        print(f"wrote {args.output}")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
