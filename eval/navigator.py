@@ -106,8 +106,7 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
     from mapgpt_local.mapgpt.parse import parse_answer
 
     args = build_parser().parse_args(["run", *run_flags])
-    header = {"run_flags": run_flags, "lora_sha256": file_digest(Path(args.lora)) if args.lora else None,
-              "code": code_version()}
+    header = {"run_flags": run_flags, "lora_sha256": file_digest(Path(args.lora)) if args.lora else None}
     done = {}
     if out.is_file():
         lines = out.read_text().splitlines()
