@@ -1,6 +1,6 @@
 """How much of the expert's choice can be read from what a prompt says: a linear probe.
 
-    python eval/probe_choices.py --data DIR [--variant map] [--epochs 60] [--output FILE]
+    python eval/probe_choices.py --data DIR [--variant map] [--epochs 1,3,10,30] [--output FILE]
 
 A softmax over each state's action options, scored by a linear model of plain
 features of the prompt text alone (the option's direction word crossed with the
@@ -124,7 +124,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
     parser.add_argument("--variant", default="map")
-    parser.add_argument("--epochs", type=int, default=30)
+    parser.add_argument("--epochs", default="1,3,10,30", help="a probe per count of training epochs (comma-joined)")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
     started = time.time()
@@ -133,19 +133,20 @@ def main() -> int:
     if not train_rows or not held_rows:
         sys.exit(f"{args.data}: no {args.variant} rows in train.jsonl or heldout.jsonl")
     train, held = states(train_rows), states(held_rows)
-    w = fit(train, args.epochs)
-    fit_acc = accuracy(w, train)[0]
-    probe, chance, first = accuracy(w, held)
-    low, high = interval(w, held)
+    rows = []
+    for epochs in (int(e) for e in args.epochs.split(",")):
+        w = fit(train, epochs)
+        probe, chance, first = accuracy(w, held)
+        low, high = interval(w, held)
+        rows.append(f"| linear probe, {epochs} epoch{'s' if epochs > 1 else ''} ({100 * accuracy(w, train)[0]:.1f}% "
+                    f"on its own training states) | {100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |")
     lines = ["# How much of the expert's choice the prompt text gives away (a linear probe)", "",
              f"- command: `python eval/probe_choices.py {' '.join(sys.argv[1:])}`",
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
              f"- code: {describe(code_version())}; date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
              f"- data: `{args.data}` variant {args.variant}: {len(train)} training states, {len(held)} held-out "
              f"states (train scans held out of training)", "",
-             "| picker | expert's choice on held-out states % |", "|---|---|",
-             f"| linear probe ({args.epochs} epochs; {100 * fit_acc:.1f}% on its own training states) | "
-             f"{100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |",
+             "| picker | expert's choice on held-out states % [95%] |", "|---|---|", *rows,
              f"| uniformly random (expected) | {100 * chance:.1f} |",
              f"| always the first option | {100 * first:.1f} |", ""]
     text = "\n".join(lines)
