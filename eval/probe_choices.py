@@ -73,7 +73,9 @@ def _hash(feature: str) -> int:
     return int.from_bytes(hashlib.blake2b(feature.encode(), digest_size=8).digest(), "little") % BUCKETS
 
 
-def states(rows: list[dict]) -> list[tuple[list[np.ndarray], int]]:
+def states(rows: list[dict], names: dict[int, str] | None = None) -> list[tuple[list[np.ndarray], int]]:
+    """Each row as (one feature-index array per option, the expert's option); ``names``
+    collects each index's feature."""
     out = []
     for row in rows:
         user = next(m["content"] for m in row["messages"] if m["role"] == "user")
@@ -82,8 +84,12 @@ def states(rows: list[dict]) -> list[tuple[list[np.ndarray], int]]:
         labels = [o.split(".", 1)[0] for o in options]
         if letter is None or letter.group(1) not in labels:
             raise ValueError(f"row {row['id']}: its action letter is not one of its options")
-        feats = [np.array(sorted({_hash(f) for f in option_features(instruction, visited, step, o)}))
-                 for o in options]
+        feats = []
+        for o in options:
+            hashed = {_hash(f): f for f in option_features(instruction, visited, step, o)}
+            if names is not None:
+                names.update(hashed)
+            feats.append(np.array(sorted(hashed)))
         out.append((feats, labels.index(letter.group(1))))
     return out
 
@@ -132,7 +138,8 @@ def main() -> int:
     held_rows = [r for r in read_rows(args.data / "heldout.jsonl") if r["variant"] == args.variant]
     if not train_rows or not held_rows:
         sys.exit(f"{args.data}: no {args.variant} rows in train.jsonl or heldout.jsonl")
-    train, held = states(train_rows), states(held_rows)
+    names: dict[int, str] = {}
+    train, held = states(train_rows, names), states(held_rows)
     rows = []
     for epochs in (int(e) for e in args.epochs.split(",")):
         w = fit(train, epochs)
@@ -148,7 +155,10 @@ def main() -> int:
              f"states (train scans held out of training)", "",
              "| picker | expert's choice on held-out states % [95%] |", "|---|---|", *rows,
              f"| uniformly random (expected) | {100 * chance:.1f} |",
-             f"| always the first option | {100 * first:.1f} |", ""]
+             f"| always the first option | {100 * first:.1f} |", "",
+             f"The heaviest features of the last probe (weight, feature; `d:` the option's direction, `w:` an "
+             f"instruction word, `stepN` the step):", "",
+             *(f"- {w[k]:+.2f} `{names.get(k, k)}`" for k in np.argsort(-np.abs(w))[:12]), ""]
     text = "\n".join(lines)
     if args.output:
         args.output.write_text(text)
