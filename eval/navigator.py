@@ -82,14 +82,41 @@ def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
     return held[:rows] if rows else held
 
 
-def _option_labels(user: str) -> list[str]:
+def _option_places(user: str) -> dict[str, str | None]:
+    """The prompt's option letters (in order), each with the place it leads to."""
     import ast
     import re
 
     line = re.search(r"^Action options \(step \d+\): (\[.*\])\s*$", user, re.M)
     if line is None:
         raise ValueError("a prompt without its Action options line")
-    return [o.split(".", 1)[0] for o in ast.literal_eval(line.group(1))]
+    places = {}
+    for option in ast.literal_eval(line.group(1)):
+        place = re.search(r"\bPlace (\d+)", option)
+        places[option.split(".", 1)[0]] = place.group(1) if place else None
+    return places
+
+
+def _option_labels(user: str) -> list[str]:
+    return list(_option_places(user))
+
+
+def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, int, int]:
+    """(answers whose Thought names its move's place as the expert's texts do, "... to
+    Place N": of those, how many name the expert's place, and how many give the letter
+    of the place they name)."""
+    import re
+
+    named = right = agree = 0
+    for row, answer in zip(rows, answers):
+        places = _option_places(next(m["content"] for m in row["messages"] if m["role"] == "user"))
+        move = re.search(r"So I [^.]*? to Place (\d+)", answer["text"])
+        if move is None:
+            continue
+        named += 1
+        right += places.get(answer["expert"]) == move.group(1)
+        agree += places.get(answer["chosen"]) == move.group(1)
+    return named, right, agree
 
 
 def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
@@ -163,8 +190,9 @@ def states(args) -> list[str]:
     idx = resample_indices(len(rows), 2000, 0)
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
     first = None
-    table = ["| adapter | expert's choice % [95%] | paired difference to the first [95%] | s/decision |",
-             "|---|---|---|---|"]
+    table = ["| adapter | expert's choice % [95%] | paired difference to the first [95%] | Thought names a place "
+             "| ... the expert's | ... and the letter is its | s/decision |",
+             "|---|---|---|---|---|---|---|"]
     for name, path in named:
         hits = np.array([r["chosen"] == r["expert"] for r in results[name]], float)
         low, high = np.percentile(100 * hits[idx].mean(1), [2.5, 97.5])
@@ -176,12 +204,17 @@ def states(args) -> list[str]:
             dl, dh = np.percentile(100 * d[idx].mean(1), [2.5, 97.5])
             diff = f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
         seconds = np.mean([r["seconds"] for r in results[name]])
+        named_n, right, agree = thought_figures(rows, results[name])
+        share = (lambda k: f"{100 * k / named_n:.1f}%") if named_n else (lambda k: "")
         table.append(f"| {name} (`{path or 'no adapter'}`) | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | "
-                     f"{diff} | {seconds:.2f} |")
-    table.append(f"| uniformly random (expected) | {chance:.1f} | | |")
+                     f"{diff} | {100 * named_n / len(rows):.0f}% | {share(right)} | {share(agree)} | {seconds:.2f} |")
+    table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | |")
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
-            f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label.", "", *table, ""]
+            f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label. The last "
+            "three columns read the answer's Thought where it names its move as the expert's texts do (`So I "
+            "... to Place N`): how often it does, how often that place is the expert's, and how often the "
+            "action letter is that place's (the model acting on what it wrote).", "", *table, ""]
 
 
 def export(snapshot: Path) -> Path:
