@@ -140,6 +140,9 @@ def main() -> int:
         sys.exit(f"{args.data}: no {args.variant} rows in train.jsonl or heldout.jsonl")
     names: dict[int, str] = {}
     train, held = states(train_rows, names), states(held_rows)
+    moves = [o for r in held_rows for o in _prompt_parts(next(m["content"] for m in r["messages"]
+                                                            if m["role"] == "user"))[3] if ":" in o]
+    blind = sum("<nothing recognisable>" in o for o in moves)
     rows = []
     for epochs in (int(e) for e in args.epochs.split(",")):
         w = fit(train, epochs)
@@ -152,7 +155,9 @@ def main() -> int:
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
              f"- code: {describe(code_version())}; date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
              f"- data: `{args.data}` variant {args.variant}: {len(train)} training states, {len(held)} held-out "
-             f"states (train scans held out of training)", "",
+             f"states (train scans held out of training)",
+             f"- of the held-out states' {len(moves)} move options, {blind} ({100 * blind / len(moves):.0f}%) read "
+             f"`<nothing recognisable>`", "",
              "| picker | expert's choice on held-out states % [95%] |", "|---|---|", *rows,
              f"| uniformly random (expected) | {100 * chance:.1f} |",
              f"| always the first option | {100 * first:.1f} |", "",
