@@ -229,7 +229,8 @@ def head(title: str, started: float, note: str | None) -> list[str]:
     return [f"# {title}", "",
             f"- command: `python eval/navigator.py {shlex.join(sys.argv[1:])}`",
             f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}; no GPU",
-            f"- written by code {describe(code_version())}; the code column says which code ran each row",
+            f"- written by code {describe(code_version())}"
+            + ("; the code column says which code ran each row" if sys.argv[1:2] != ["states"] else ""),
             f"- date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
             *([f"- note: {note}"] if note else []), ""]
 
