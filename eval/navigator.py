@@ -82,16 +82,28 @@ def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
     return held[:rows] if rows else held
 
 
-def _option_places(user: str) -> dict[str, str | None]:
-    """The prompt's option letters (in order), each with the place it leads to."""
+def prompt_options(user: str) -> list[str]:
+    """The option texts (``A. stop``, ...) after a prompt's ``Action options (step t):``,
+    in either layout (``--options-layout list``: a Python list on that line; ``lines``:
+    one option per line to the end of the prompt)."""
     import ast
     import re
 
-    line = re.search(r"^Action options \(step \d+\): (\[.*\])\s*$", user, re.M)
-    if line is None:
-        raise ValueError("a prompt without its Action options line")
+    head = re.search(r"^Action options \(step \d+\):(.*)$", user, re.M)
+    if head is None:
+        raise ValueError("a prompt without its 'Action options (step t):' line")
+    rest = head.group(1).strip()
+    if rest.startswith("["):
+        return list(ast.literal_eval(rest))
+    return [line.strip() for line in user[head.end():].splitlines() if re.match(r"^\s*[A-Z]\. ", line)]
+
+
+def _option_places(user: str) -> dict[str, str | None]:
+    """The prompt's option letters (in order), each with the place it leads to."""
+    import re
+
     places = {}
-    for option in ast.literal_eval(line.group(1)):
+    for option in prompt_options(user):
         place = re.search(r"\bPlace (\d+)", option)
         places[option.split(".", 1)[0]] = place.group(1) if place else None
     return places

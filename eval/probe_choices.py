@@ -16,9 +16,7 @@ better; if it sits well above the navigator, the navigator has more to learn.
 from __future__ import annotations
 
 import argparse
-import ast
 import hashlib
-import json
 import os
 import platform
 import re
@@ -32,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
+from navigator import prompt_options  # noqa: E402  (eval/navigator.py, beside this file)
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 
 BUCKETS = 1 << 18
@@ -43,11 +42,11 @@ def _prompt_parts(user: str) -> tuple[str, list[str], int, list[str]]:
     """(instruction, trajectory places, step, option texts) of a MapGPT prompt."""
     instruction = re.search(r"^Instruction: (.*)$", user, re.M)
     trajectory = re.search(r"^Trajectory: (.*)$", user, re.M)
-    options = re.search(r"^Action options \(step (\d+)\): (\[.*\])\s*$", user, re.M)
-    if not (instruction and options):
+    step = re.search(r"^Action options \(step (\d+)\):", user, re.M)
+    if not (instruction and step):
         raise ValueError("not a MapGPT prompt (no Instruction or Action options line)")
     places = re.findall(r"Place (\d+)", trajectory.group(1)) if trajectory else []
-    return instruction.group(1), places, int(options.group(1)), ast.literal_eval(options.group(2))
+    return instruction.group(1), places, int(step.group(1)), prompt_options(user)
 
 
 def option_features(instruction: str, visited: list[str], step: int, option: str) -> list[str]:
@@ -161,7 +160,7 @@ def main() -> int:
              "| picker | expert's choice on held-out states % [95%] |", "|---|---|", *rows,
              f"| uniformly random (expected) | {100 * chance:.1f} |",
              f"| always the first option | {100 * first:.1f} |", "",
-             f"The heaviest features of the last probe (weight, feature; `d:` the option's direction, `w:` an "
+             "The heaviest features of the last probe (weight, feature; `d:` the option's direction, `w:` an "
              f"instruction word, `stepN` the step):", "",
              *(f"- {w[k]:+.2f} `{names.get(k, k)}`" for k in np.argsort(-np.abs(w))[:12]), ""]
     text = "\n".join(lines)
