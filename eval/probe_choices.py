@@ -161,7 +161,7 @@ def main() -> int:
              f"| uniformly random (expected) | {100 * chance:.1f} |",
              f"| always the first option | {100 * first:.1f} |", "",
              "The heaviest features of the last probe (weight, feature; `d:` the option's direction, `w:` an "
-             f"instruction word, `stepN` the step):", "",
+             "instruction word, `stepN` the step):", "",
              *(f"- {w[k]:+.2f} `{names.get(k, k)}`" for k in np.argsort(-np.abs(w))[:12]), ""]
     text = "\n".join(lines)
     if args.output:
