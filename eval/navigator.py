@@ -37,7 +37,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
-from mapgpt_local.report import build_report, render_markdown, resample_indices  # noqa: E402
+from mapgpt_local.report import bootstrap_interval, build_report, render_markdown, resample_indices  # noqa: E402
 
 
 def run(args: list[str], run_dir: Path) -> dict:
@@ -207,13 +207,13 @@ def states(args) -> list[str]:
              "|---|---|---|---|---|---|---|"]
     for name, path in named:
         hits = np.array([r["chosen"] == r["expert"] for r in results[name]], float)
-        low, high = np.percentile(100 * hits[idx].mean(1), [2.5, 97.5])
+        low, high = (100 * v for v in bootstrap_interval(hits, idx))
         diff = ""
         if first is None:
             first = hits
         else:
             d = hits - first
-            dl, dh = np.percentile(100 * d[idx].mean(1), [2.5, 97.5])
+            dl, dh = (100 * v for v in bootstrap_interval(d, idx))
             diff = f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
         seconds = np.mean([r["seconds"] for r in results[name]])
         named_n, right, agree = thought_figures(rows, results[name])

@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from navigator import prompt_options  # noqa: E402  (eval/navigator.py, beside this file)
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
+from mapgpt_local.report import bootstrap_interval, resample_indices  # noqa: E402
 
 BUCKETS = 1 << 18
 DIRECTIONS = ("go up", "go down", "turn left", "turn right", "turn around", "go forward", "move back")
@@ -120,9 +121,7 @@ def accuracy(w: np.ndarray, data) -> tuple[float, float, float]:
 
 def interval(w: np.ndarray, data, samples: int = 2000, seed: int = 0) -> tuple[float, float]:
     hits = np.array([int(np.argmax([w[f].sum() for f in feats]) == gold) for feats, gold in data], float)
-    idx = np.random.default_rng(seed).integers(0, len(hits), size=(samples, len(hits)))
-    low, high = np.percentile(hits[idx].mean(1), [2.5, 97.5])
-    return float(low), float(high)
+    return bootstrap_interval(hits, resample_indices(len(hits), samples, seed))
 
 
 def main() -> int:
