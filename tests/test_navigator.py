@@ -60,6 +60,33 @@ def test_expert_labels_reproduce_the_shortest_path(tmp_path):
             assert metrics["spl"] == pytest.approx(want_spl)
 
 
+def test_shortest_options_tie_equal_routes_and_prefer_moves():
+    """A diamond: from h, a and b both lead to the goal g in 2 m (b's route off by float
+    noise), c is longer. Both ties are the expert's; the pick is the move before the
+    global move, then option order; at the goal only stop is."""
+    import networkx as nx
+    from mapgpt_local.llm.base import OfferedOption
+    from mapgpt_local.navigator.agreement import expert_labels
+    from mapgpt_local.navigator.expert import expert_option, shortest_options
+    from mapgpt_local.data.episodes import Episode
+    from mapgpt_local.sim.graph import NavGraph
+
+    g = nx.Graph()
+    g.add_weighted_edges_from([("h", "a", 1.0), ("a", "g", 1.0), ("h", "b", 1.0 + 1e-9), ("b", "g", 1.0),
+                               ("h", "c", 1.5), ("c", "g", 1.5)])
+    graph = NavGraph("diamond", g, {v: (0.0, 0.0, 0.0) for v in g})
+    options = [OfferedOption("A", "stop", "stop"), OfferedOption("B", "global", "go to b", 2, "b"),
+               OfferedOption("C", "move", "go to c", 3, "c"), OfferedOption("D", "move", "go to a", 1, "a")]
+    assert [o.label for o in shortest_options(graph, "h", "g", options)] == ["B", "D"]
+    assert expert_labels(graph, "g", "h", options) == {"B", "D"}
+    episode = Episode(id="e", task="r2r", scan="diamond", path_id=0, instruction="go", path=("h", "a", "g"), heading=0.0)
+    assert expert_option(graph, episode, "h", options).label == "D"
+    assert expert_option(graph, episode, "h", options[:3]).label == "B"  # no move ties: the global move
+    assert expert_labels(graph, "g", "g", options) == {"A"}
+    assert expert_labels(graph, "g", "g", options[1:]) == {"B", "D"}  # stop not offered: out and back
+    assert shortest_options(graph, "h", "g", options[:1]) == []
+
+
 def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     """The expert's replayed answers are the expert's choice at every decision; the
     rule's are not always, and chance lies strictly between."""

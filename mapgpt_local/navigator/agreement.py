@@ -17,7 +17,7 @@ from ..data import DataDir, load_episodes
 from ..errors import DataError
 from ..llm.base import OfferedOption
 from ..sim.graph import NavGraph
-from .expert import option_cost
+from .expert import shortest_options
 
 
 @dataclass(frozen=True)
@@ -29,15 +29,8 @@ class EpisodeChoices:
 
 
 def expert_labels(graph: NavGraph, goal: str, here: str, options: Sequence[OfferedOption]) -> frozenset[str]:
-    """The labels as good as the expert's: stop at the goal (where offered), else
-    every move whose route to the goal is shortest (ties are all right)."""
-    if here == goal and any(o.kind == "stop" for o in options):
-        return frozenset(o.label for o in options if o.kind == "stop")
-    cost = {o.label: option_cost(graph, here, goal, o) for o in options if o.kind != "stop"}
-    if not cost:
-        return frozenset()
-    best = min(cost.values())
-    return frozenset(label for label, c in cost.items() if c <= best + 1e-6)
+    """The labels as good as the expert's (ties are all right)."""
+    return frozenset(o.label for o in shortest_options(graph, here, goal, options))
 
 
 def run_choices(run_dir: Path) -> list[EpisodeChoices]:

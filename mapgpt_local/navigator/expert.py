@@ -70,19 +70,29 @@ def option_cost(graph: NavGraph, here: str, goal: str, option: OfferedOption) ->
     return hop + graph.distance(option.viewpoint, goal)
 
 
+def shortest_options(graph: NavGraph, here: str, goal: str, options: Sequence[OfferedOption]) -> list[OfferedOption]:
+    """The options as good as the expert's, in option order: stop at the goal (where
+    offered), else every option whose route to the goal is shortest. Costs are compared
+    rounded to the micrometre, so float noise in two equal routes makes no difference."""
+    if here == goal:
+        stops = [o for o in options if o.kind == "stop"]
+        if stops:
+            return stops
+    cost = {o.label: round(option_cost(graph, here, goal, o), 6) for o in options if o.kind != "stop"}
+    if not cost:
+        return []
+    best = min(cost.values())
+    return [o for o in options if cost.get(o.label) == best]
+
+
 def expert_option(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption]) -> OfferedOption:
     """Stop at the goal; elsewhere (or while stop is not offered) the option whose
     viewpoint is next on a shortest path to the goal (moves before global moves, then
     option order, on ties)."""
-    goal = episode.goal
-    if here == goal:
-        stop = next((o for o in options if o.kind == "stop"), None)
-        if stop is not None:
-            return stop
-    movable = [o for o in options if o.kind != "stop"]
-    if not movable:
+    best = shortest_options(graph, here, episode.goal, options)
+    if not best:
         return options[0]
-    return min(movable, key=lambda o: (round(option_cost(graph, here, goal, o), 6), o.kind != "move"))
+    return min(best, key=lambda o: o.kind != "move")
 
 
 _DIRECTION = re.compile(r"^(go up to|go down to|turn left to|turn right to|turn around to|go forward to|move back to)\b")
