@@ -2,7 +2,7 @@
 
     python eval/navigator.py curve --train DIR [--episodes 50] [--paired-with RUN ...] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
-                                     [--tasks r2r,reverie] [--output FILE] [-- RUN FLAGS]
+                                     [--tasks r2r,reverie] [--only ROWS] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
                                     [--output FILE] [-- RUN FLAGS]
 
@@ -42,11 +42,12 @@ from mapgpt_local.report import bootstrap_interval, build_report, render_markdow
 
 def run(args: list[str], run_dir: Path) -> dict:
     """The run's metrics, with ``code``: the code that started it."""
-    command = [sys.executable, "-m", "mapgpt_local", "run", "--quiet", *args, "--output", str(run_dir)]
+    command = [sys.executable, "-m", "mapgpt_local", "run", *args, "--output", str(run_dir)]
     print(f"{run_dir.name}: {shlex.join(command[3:])}", flush=True)
-    done = subprocess.run(command, cwd=ROOT, capture_output=True, text=True)
+    # the run's progress bar and messages go to this script's stderr: a val-unseen row takes hours
+    done = subprocess.run(command, cwd=ROOT, stdout=subprocess.DEVNULL)
     if done.returncode != 0:
-        sys.exit(f"run failed ({run_dir}):\n{done.stderr[-3000:]}")
+        sys.exit(f"run failed ({run_dir}, exit {done.returncode}): its messages are above")
     metrics = json.loads((run_dir / "metrics.json").read_text())
     metrics["code"] = describe(json.loads((run_dir / "config.json").read_text()).get("code"))
     return metrics
@@ -318,27 +319,42 @@ def curve(args) -> list[str]:
             *rows, "", *paired]
 
 
+def compare_grid(task: str, map_adapter: Path, nomap_adapter: Path | None) -> list[tuple[str, list[str]]]:
+    """The rows of one task's table: (label, run flags)."""
+    grid = [("base model (Gemma 3 270M)", []), ("trained, map", ["--lora", str(map_adapter)])]
+    if nomap_adapter and task == "r2r":
+        grid.append(("trained without the map (--no-map)", ["--no-map", "--lora", str(nomap_adapter)]))
+    if task == "r2r":
+        grid.append(("trained, map, no grammar", ["--no-grammar", "--lora", str(map_adapter)]))
+    return grid + [("rule", ["--backend", "rule"]), ("random", ["--agent", "random"])]
+
+
+def row_name(label: str) -> str:
+    return label.split(" (")[0].replace(", ", "-").replace(" ", "-")
+
+
 def compare(args) -> list[str]:
     sections = []
     for task in args.tasks.split(","):
         select = ["--dataset", task, "--data-dir", str(args.data_dir), "--split", "val_unseen",
                   "--sample", str(args.sample), "--seed", "0", *args.extra]
-        grid = [("base model (Gemma 3 270M)", []), ("trained, map", ["--lora", str(args.map_adapter)])]
-        if args.nomap_adapter and task == "r2r":
-            grid.append(("trained without the map (--no-map)", ["--no-map", "--lora", str(args.nomap_adapter)]))
-        if task == "r2r":
-            grid.append(("trained, map, no grammar", ["--no-grammar", "--lora", str(args.map_adapter)]))
-        grid += [("rule", ["--backend", "rule"]), ("random", ["--agent", "random"])]
+        grid = compare_grid(task, args.map_adapter, args.nomap_adapter)
+        chosen = [(label, flags) for label, flags in grid if args.only is None or row_name(label) in args.only]
         dirs, labels = [], {}
-        for label, flags in grid:
-            d = args.runs_dir / task / label.split(" (")[0].replace(", ", "-").replace(" ", "-")
+        for label, flags in chosen:
+            d = args.runs_dir / task / row_name(label)
             run([*select, *flags], d)
             dirs.append(d)
             labels[d.name] = label
+        if not dirs:
+            continue
         report = build_report(dirs, samples=2000, seed=0)
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
         sections += [f"## {task.upper()} val-unseen, {args.sample} seeded episodes", "", render_markdown(report), ""]
+        missing = [label for label, _ in grid if (label, _) not in chosen]
+        if missing:
+            sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]
     return sections
 
 
@@ -361,6 +377,9 @@ def main() -> int:
     parser.add_argument("--nomap-adapter", type=Path)
     parser.add_argument("--sample", type=int, default=216)
     parser.add_argument("--tasks", default="r2r,reverie")
+    parser.add_argument("--only", default=None,
+                        help="compare: comma-joined rows to run and tabulate (default: all), e.g. "
+                             "base-model,trained-map,trained-without-the-map,trained-map-no-grammar,rule,random")
     parser.add_argument("--note", default=None)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
     parser.add_argument("--output", type=Path, default=None)
@@ -380,6 +399,10 @@ def main() -> int:
     else:
         if not args.map_adapter:
             parser.error("compare needs --map-adapter FILE")
+        args.only = set(args.only.split(",")) if args.only else None
+        known = {row_name(label) for task in ("r2r", "reverie") for label, _ in compare_grid(task, args.map_adapter, "x")}
+        if args.only and args.only - known:
+            parser.error(f"--only: unknown rows {', '.join(sorted(args.only - known))} (known: {', '.join(sorted(known))})")
         body, title = compare(args), "The trained navigator on val-unseen"
     text = "\n".join(head(title, started, args.note) + body)
     if args.output:
