@@ -37,6 +37,11 @@ SHOWN = ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate",
 # identity keys that say nothing a reader compares runs by
 QUIET_KEYS = {"merged_from", "data_files", "bboxes", "prompt_files", "grammar_files", "completion_layout",
               "model_digest", "captions_file", "script_digest", "mmproj_digest", "version", "shard", "code"}
+# settings of the language model: a run whose agent calls none (random, oracle, shortest) shows "-" there,
+# not the defaults its config happens to hold
+MODEL_KEYS = {"backend", "model", "model_path", "context_size", "n_ctx", "lora", "lora_digest", "lora_path", "threads",
+              "temperature", "max_tokens", "chat_format", "grammar_engine", "base_url", "endpoint", "server_dialect",
+              "mmproj", "response_format", "weight_layout", "system", "script"}
 
 
 @dataclass
@@ -131,7 +136,8 @@ def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) ->
         scored = [run.rows[e].scores for e in common]
         row: dict = {"run": run.label, "path": str(run.path), "n": len(common),
                      "code": code_of([run.rows[e] for e in common], run.config)}
-        row.update({k: run.config.get(k) for k in report.differing})
+        calls_model = run.config.get("agent", "mapgpt") == "mapgpt"
+        row.update({k: run.config.get(k) if calls_model or k not in MODEL_KEYS else None for k in report.differing})
         metrics = aggregate(scored)
         row.update({k: metrics[k] for k in ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate")})
         row.update(agent_figures([run.rows[e] for e in common]))

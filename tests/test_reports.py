@@ -49,6 +49,14 @@ def test_bootstrap_interval_is_seeded_and_sane():
         bootstrap_interval(values, resample_indices(10, 500, 0))
 
 
+def test_runs_without_a_model_show_no_model_settings(runs):
+    report = build_report([runs["rule"], runs["random"]], samples=200, seed=0)
+    assert "backend" in report.differing
+    rule, random_ = report.rows
+    assert rule["backend"] == "rule" and random_["backend"] is None
+    assert "| random | random | - |" in render_markdown(report)
+
+
 def test_a_runs_interval_does_not_depend_on_the_other_runs_in_the_report(runs):
     keys = ("sr_ci_low", "sr_ci_high", "spl_ci_low", "spl_ci_high", "osr_ci_low", "osr_ci_high")
     alone = build_report([runs["random"]], samples=500, seed=3).rows[0]
