@@ -53,12 +53,16 @@ def run(args: list[str], run_dir: Path) -> dict:
     return metrics
 
 
-def choice_cells(run_dir: Path, samples: int = 2000, seed: int = 0) -> str:
+def choice_cells(run_dir: Path, samples: int = 2000, seed: int = 0, episodes: list[str] | None = None) -> str:
     """The share of decisions that were the expert's with its 95% interval over
-    episodes, and the chance figure in the same states (two table cells)."""
+    episodes (all finished, or only ``episodes``), and the chance figure in the same
+    states (two table cells)."""
     import numpy as np
 
     choices = run_choices(run_dir)
+    if episodes is not None:
+        wanted = set(episodes)
+        choices = [c for c in choices if c.instr_id in wanted]
     if not choices:
         return " | "
     r = np.array([c.expert for c in choices], float)
@@ -352,6 +356,13 @@ def compare(args) -> list[str]:
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
         sections += [f"## {task.upper()} val-unseen, {args.sample} seeded episodes", "", render_markdown(report), ""]
+        agreement = [f"| {row['run']} | {choice_cells(Path(row['path']), episodes=report.common)} |"
+                     for row in report.rows if run_choices(Path(row["path"]))]
+        if agreement:
+            sections += [f"Decisions that were the expert's on the same {len(report.common)} episodes (any option "
+                         "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
+                         "random pick among the same options in the same states:", "",
+                         "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
         missing = [label for label, _ in grid if (label, _) not in chosen]
         if missing:
             sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]
