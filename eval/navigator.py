@@ -53,16 +53,12 @@ def run(args: list[str], run_dir: Path) -> dict:
     return metrics
 
 
-def choice_cells(run_dir: Path, samples: int = 2000, seed: int = 0, episodes: list[str] | None = None) -> str:
-    """The share of decisions that were the expert's with its 95% interval over
-    episodes (all finished, or only ``episodes``), and the chance figure in the same
-    states (two table cells)."""
+def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
+    """The share of decisions that were the expert's with its 95% interval over the
+    episodes of ``choices`` (``run_choices``), and the chance figure in the same states
+    (two table cells)."""
     import numpy as np
 
-    choices = run_choices(run_dir)
-    if episodes is not None:
-        wanted = set(episodes)
-        choices = [c for c in choices if c.instr_id in wanted]
     if not choices:
         return " | "
     r = np.array([c.expert for c in choices], float)
@@ -275,7 +271,7 @@ def curve(args) -> list[str]:
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(m: dict, run_dir: Path) -> str:
-        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_dir)}"
+        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir))}"
 
     def fmt(value, digits=3):
         return "" if value is None else f"{value:.{digits}f}"
@@ -356,14 +352,18 @@ def compare(args) -> list[str]:
         for row in report.rows:
             row["run"] = labels.get(Path(row["path"]).name, row["run"])
         sections += [f"## {task.upper()} val-unseen, {args.sample} seeded episodes", "", render_markdown(report), ""]
-        agreement = [f"| {row['run']} | {choice_cells(Path(row['path']), episodes=report.common)} |"
-                     for row in report.rows if run_choices(Path(row["path"]))]
+        common = set(report.common)
+        agreement = []
+        for row in report.rows:
+            choices = [c for c in run_choices(Path(row["path"])) if c.instr_id in common]
+            if choices:  # random logs no decisions
+                agreement.append(f"| {row['run']} | {choice_cells(choices)} |")
         if agreement:
             sections += [f"Decisions that were the expert's on the same {len(report.common)} episodes (any option "
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
                          "random pick among the same options in the same states:", "",
                          "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
-        missing = [label for label, _ in grid if (label, _) not in chosen]
+        missing = [label for label, _ in grid if label not in labels.values()]
         if missing:
             sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]
     return sections
