@@ -2,7 +2,7 @@
 
     python eval/navigator.py curve --train DIR [--episodes 50] [--paired-with RUN ...] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
-                                     [--tasks r2r,reverie] [--only ROWS] [--output FILE] [-- RUN FLAGS]
+                                     [--tasks r2r,reverie] [--only ROWS] [--no-run] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
                                     [--output FILE] [-- RUN FLAGS]
 
@@ -340,12 +340,19 @@ def compare(args) -> list[str]:
                   "--sample", str(args.sample), "--seed", "0", *args.extra]
         grid = compare_grid(task, args.map_adapter, args.nomap_adapter)
         chosen = [(label, flags) for label, flags in grid if args.only is None or row_name(label) in args.only]
-        dirs, labels = [], {}
+        dirs, labels, unstarted = [], {}, []
         for label, flags in chosen:
             d = args.runs_dir / task / row_name(label)
-            run([*select, *flags], d)
+            if args.no_run:
+                if not (d / "preds.jsonl").is_file() or not (d / "preds.jsonl").read_text().strip():
+                    unstarted.append(label)
+                    continue
+            else:
+                run([*select, *flags], d)
             dirs.append(d)
             labels[d.name] = label
+        if unstarted:
+            sections += [f"Not started yet under `{args.runs_dir / task}`: {'; '.join(unstarted)}.", ""]
         if not dirs:
             continue
         report = build_report(dirs, samples=2000, seed=0)
@@ -363,7 +370,7 @@ def compare(args) -> list[str]:
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
                          "random pick among the same options in the same states:", "",
                          "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
-        missing = [label for label, _ in grid if label not in labels.values()]
+        missing = [label for label, _ in grid if label not in labels.values() and label not in unstarted]
         if missing:
             sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]
     return sections
@@ -391,6 +398,9 @@ def main() -> int:
     parser.add_argument("--only", default=None,
                         help="compare: comma-joined rows to run and tabulate (default: all), e.g. "
                              "base-model,trained-map,trained-without-the-map,trained-map-no-grammar,rule,random")
+    parser.add_argument("--no-run", action="store_true",
+                        help="compare: run nothing, tabulate the rows' runs as they stand (a row still running "
+                             "shows on the episodes every row has finished)")
     parser.add_argument("--note", default=None)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
     parser.add_argument("--output", type=Path, default=None)

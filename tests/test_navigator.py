@@ -109,7 +109,25 @@ def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     assert run_choices(tmp_path / "nothing-logged") == []
 
 
-def test_training_prompts_are_the_prompts_run_sends(tmp_path):
+def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
+    """``compare --no-run`` starts nothing: the rows with runs are reported on the
+    episodes all of them finished (a row still running shows its count), the rest are
+    named as not started."""
+    rows = tmp_path / "rows" / "r2r"
+    assert cli("run", "--backend", "rule", "--output", rows / "rule", "--quiet") == 0
+    assert cli("run", "--agent", "random", "--output", rows / "random", "--limit", "5", "--quiet") == 0
+    (rows / "base-model").mkdir()  # a row that made its folder but finished nothing
+    out = tmp_path / "table.md"
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "compare", "--map-adapter", "none.gguf",
+                           "--tasks", "r2r", "--runs-dir", str(tmp_path / "rows"), "--no-run", "--output", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "Not started yet" in text and "base model (Gemma 3 270M); trained, map; trained, map, no grammar" in text
+    assert "compared on the 5 episodes every run finished (finished: rule 21, random 5)" in text
+    table = [line for line in text.splitlines() if line.startswith("| rule |") or line.startswith("| random |")]
+    assert len(table) == 4  # rule: metrics and decisions; random: metrics and the paired difference to rule
+    assert not list((tmp_path / "rows" / "r2r").glob("trained*"))
     """The same states rendered by make-data and by run (replaying the executed
     answers): system and user messages equal byte for byte, in every variant."""
     rows = make_demo_data(tmp_path / "data", "--detour", "0.3", "--variants", "map,no-map,no-planning")
