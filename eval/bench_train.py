@@ -47,7 +47,7 @@ def main() -> int:
             subprocess.run([sys.executable, "-m", "mapgpt_local", "make-data", "--output", str(data), "--quiet"],
                            cwd=ROOT, check=True, capture_output=True)
         started = time.monotonic()
-        model, engine = hf.load_for_training(ModelRegistry.load().resolve(None, backend="transformers"))
+        model, engine = hf.load_for_training(ModelRegistry.load().resolve_base(None, backend="transformers"))
         load_seconds = time.monotonic() - started
         samples = encode(load_rows(data / "train.jsonl", "map"), engine)
     figures = {"load_seconds": round(load_seconds, 1), "threads": torch.get_num_threads(), "batch": args.batch,

@@ -154,7 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     tr = sub.add_parser("train", help="LoRA-train a navigator on make-data rows (transformers + peft, CPU; resumable)")
     tr.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
     tr.add_argument("--output", type=Path, required=True, help="training folder (resumed when it holds a checkpoint)")
-    tr.add_argument("--model", default=None, help="transformers registry name or path (default: gemma3-270m-hf, from the GGUF)")
+    tr.add_argument("--model", default=None, help="transformers registry name or path of a base model (default: the registry's base, gemma3-270m-hf, from the GGUF)")
     tr.add_argument("--variant", default="map", help="the make-data variant to train on (map, no-map, no-planning)")
     tr.add_argument("--steps", type=POSITIVE, default=100, help="optimizer steps in all (pieces included)")
     tr.add_argument("--batch", type=POSITIVE, default=8, help="rows per optimizer step (gradients accumulated)")
@@ -178,7 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("export-lora", help="a trained adapter (peft folder) as a llama.cpp LoRA GGUF for run --lora")
     ex.add_argument("adapter", type=Path, help="the peft adapter folder (train writes <output>/adapter)")
     ex.add_argument("--base", default=None, help="the llama-cpp model it was trained on: registry name or GGUF path "
-                                                 "(default: the llama-cpp default model)")
+                                                 "(default: the registry's llama-cpp base, gemma3-270m)")
     ex.add_argument("--output", type=Path, required=True, help="the LoRA GGUF to write")
     ex.add_argument("--dtype", default="f32", choices=["f32", "f16"], help="tensor type (f16: half the size)")
 
@@ -341,7 +341,7 @@ def cmd_train(args) -> int:
     from .llm.registry import ModelRegistry
     from .navigator import train as training
 
-    spec = ModelRegistry.load().resolve(args.model, backend="transformers")
+    spec = ModelRegistry.load().resolve_base(args.model, backend="transformers")
     data = args.data / "train.jsonl" if args.data.is_dir() else args.data
     heldout = data.parent / "heldout.jsonl"
     heldout = heldout if heldout.is_file() and heldout.stat().st_size and args.val_rows else None
@@ -369,7 +369,7 @@ def cmd_export_lora(args) -> int:
     from .llm.registry import ModelRegistry
     from .navigator.lora_gguf import export_lora
 
-    base = ModelRegistry.load().resolve(args.base, backend="llama-cpp").locate()
+    base = ModelRegistry.load().resolve_base(args.base, backend="llama-cpp").locate()
     out = export_lora(args.adapter, base, args.output, args.dtype)
     print(f"{out} ({out.stat().st_size / 1e6:.1f} MB, sha256 {file_digest(out)[:16]}...) for {base}")
     return 0

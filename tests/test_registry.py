@@ -19,6 +19,19 @@ def test_shipped_registry_resolves_defaults_and_names():
         reg.resolve("zzz", "llama-cpp")
 
 
+def test_training_starts_from_a_base_never_from_an_adapter(tmp_path):
+    reg = ModelRegistry.load()
+    assert reg.resolve_base(None, "transformers").name == "gemma3-270m-hf"
+    assert reg.resolve_base(None, "llama-cpp").name == "gemma3-270m" and not reg.resolve_base(None, "llama-cpp").lora
+    with pytest.raises(ModelError, match="'gemma3-270m-nav-hf' carries an adapter .*'gemma3-270m-hf'"):
+        reg.resolve_base("gemma3-270m-nav-hf", "transformers")
+    path = tmp_path / "reg.json"
+    path.write_text(json.dumps({"models": [{"name": "a", "backend": "llama-cpp", "source": {"path": "a.gguf"}}],
+                                "bases": {"llama-cpp": "b"}}))
+    with pytest.raises(ModelError, match="bases: llama-cpp names 'b', which is not a model of the registry"):
+        ModelRegistry.load(path)
+
+
 def test_paths_resolve_to_ad_hoc_entries(tmp_path):
     model = tmp_path / "m.gguf"
     model.write_bytes(b"GGUF")

@@ -79,7 +79,8 @@ class ModelSpec:
 @dataclass
 class ModelRegistry:
     models: dict[str, ModelSpec]
-    defaults: dict[str, str] = field(default_factory=dict)
+    defaults: dict[str, str] = field(default_factory=dict)  # what run uses, per backend
+    bases: dict[str, str] = field(default_factory=dict)  # what train and export-lora start from, per backend
     source: Path | None = None
 
     @classmethod
@@ -104,7 +105,11 @@ class ModelRegistry:
             if not ("path" in spec.source or "package" in spec.source):
                 raise ModelError(f"{path}: model {spec.name!r}: source needs 'path' or 'package'")
             models[spec.name] = spec
-        return cls(models, raw.get("defaults", {}), path)
+        for key in ("defaults", "bases"):
+            for backend, name in raw.get(key, {}).items():
+                if name not in models:
+                    raise ModelError(f"{path}: {key}: {backend} names {name!r}, which is not a model of the registry")
+        return cls(models, raw.get("defaults", {}), raw.get("bases", {}), path)
 
     def resolve(self, name_or_path: str | None, backend: str) -> ModelSpec:
         """A registry entry by name, the backend's default, or an ad-hoc entry for a path."""
@@ -121,6 +126,19 @@ class ModelRegistry:
         if path.exists():
             return ModelSpec(name=str(path), backend=backend, source={"path": str(path)})
         raise ModelError(f"unknown model {name_or_path!r}: not a registry name ({', '.join(self.models)}) and no such file")
+
+    def resolve_base(self, name_or_path: str | None, backend: str) -> ModelSpec:
+        """The model an adapter is trained on or exported for: a name, a path, or the
+        backend's base (``bases``); never an entry that carries an adapter itself."""
+        if name_or_path is None:
+            if backend not in self.bases:
+                raise ModelError(f"no base model for backend {backend!r} in {self.source}; pass --model")
+            name_or_path = self.bases[backend]
+        spec = self.resolve(name_or_path, backend)
+        if spec.lora:
+            raise ModelError(f"model {spec.name!r} carries an adapter ({spec.lora}): training and export start from "
+                             f"its base model, e.g. {self.bases.get(backend, 'a GGUF path')!r}")
+        return spec
 
     def describe(self) -> list[str]:
         lines = [f"registry: {self.source}"]
