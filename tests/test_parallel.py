@@ -69,7 +69,7 @@ def test_parallel_with_an_ordered_script_is_refused(tmp_path, capsys):
 @pytest.mark.llama
 def test_parallel_llama_cpp_answers_as_sequential(tmp_path):
     require("llama_cpp", extra="llama")
-    args = ["run", "--limit", "3", "--quiet", "--thought-chars", "80", "--planning-chars", "40"]
+    args = ["run", "--model", "gemma3-270m", "--limit", "3", "--quiet", "--thought-chars", "80", "--planning-chars", "40"]
     assert run_cli(*args, "--output", tmp_path / "seq") == 0
     assert run_cli(*args, "--parallel", "3", "--output", tmp_path / "par") == 0
     same_results(tmp_path / "seq", tmp_path / "par")
@@ -83,7 +83,7 @@ def test_parallel_with_repacked_weights_is_refused(tmp_path, capsys):
 @pytest.mark.llama
 def test_parallel_llama_cpp_answers_as_sequential_on_20_real_episodes(real_data, tmp_path):
     require("llama_cpp", extra="llama")
-    args = ["run", "--dataset", "r2r", "--data-dir", real_data.root, "--sample", "20", "--max-actions", "2", "--quiet",
+    args = ["run", "--model", "gemma3-270m", "--dataset", "r2r", "--data-dir", real_data.root, "--sample", "20", "--max-actions", "2", "--quiet",
             "--thought-chars", "40", "--planning-chars", "20", "--max-tokens", "48"]
     assert run_cli(*args, "--output", tmp_path / "seq") == 0
     assert run_cli(*args, "--parallel", "8", "--output", tmp_path / "par") == 0
