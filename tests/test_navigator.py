@@ -128,6 +128,9 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     table = [line for line in text.splitlines() if line.startswith("| rule |") or line.startswith("| random |")]
     assert len(table) == 4  # rule: metrics and decisions; random: metrics and the paired difference to rule
     assert not list((tmp_path / "rows" / "r2r").glob("trained*"))
+
+
+def test_training_prompts_are_the_prompts_run_sends(tmp_path):
     """The same states rendered by make-data and by run (replaying the executed
     answers): system and user messages equal byte for byte, in every variant."""
     rows = make_demo_data(tmp_path / "data", "--detour", "0.3", "--variants", "map,no-map,no-planning")
