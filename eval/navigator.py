@@ -344,7 +344,7 @@ def compare(args) -> list[str]:
         for label, flags in chosen:
             d = args.runs_dir / task / row_name(label)
             if args.no_run:
-                if not (d / "preds.jsonl").is_file() or not (d / "preds.jsonl").read_text().strip():
+                if not (d / "preds.jsonl").is_file() or (d / "preds.jsonl").stat().st_size == 0:
                     unstarted.append(label)
                     continue
             else:

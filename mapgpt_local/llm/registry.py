@@ -132,7 +132,8 @@ class ModelRegistry:
         backend's base (``bases``); never an entry that carries an adapter itself."""
         if name_or_path is None:
             if backend not in self.bases:
-                raise ModelError(f"no base model for backend {backend!r} in {self.source}; pass --model")
+                raise ModelError(f"no base model for backend {backend!r} in {self.source}; name one "
+                                 "(train --model, export-lora --base)")
             name_or_path = self.bases[backend]
         spec = self.resolve(name_or_path, backend)
         if spec.lora:
