@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import bootstrap_interval, build_report, render_markdown, resample_indices  # noqa: E402
+from mapgpt_local.rundir import PREDS  # noqa: E402
 
 
 def run(args: list[str], run_dir: Path) -> dict:
@@ -344,7 +345,8 @@ def compare(args) -> list[str]:
         for label, flags in chosen:
             d = args.runs_dir / task / row_name(label)
             if args.no_run:
-                if not (d / "preds.jsonl").is_file() or (d / "preds.jsonl").stat().st_size == 0:
+                preds = d / PREDS
+                if not preds.is_file() or preds.stat().st_size == 0:
                     unstarted.append(label)
                     continue
             else:
