@@ -13,7 +13,10 @@ with its validation loss beside it. ``compare``: R2R val-unseen (and REVERIE
 val-unseen, zero-shot transfer) with the base model, the trained model with the map,
 the no-map adapter on ``--no-map`` prompts, the trained model without the grammar,
 and the rule and random baselines, through ``mapgpt-local report`` (95% intervals,
-paired differences to the first row). ``states``: each adapter (``base`` for none)
+paired differences to the first row), then each question the table asks (does the
+map help, does training, is the grammar still needed, the navigator against the rule
+and a random walk) as the paired difference of its two rows on the episodes both
+finished. ``states``: each adapter (``base`` for none)
 answers the prompts of a make-data folder's held-out rows (train scans, the expert's
 own states, byte for byte the run's prompts) under the run's constraint, and is
 scored on whether its action is the expert's label: the same states for every
@@ -37,7 +40,8 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
-from mapgpt_local.report import bootstrap_interval, build_report, render_markdown, resample_indices  # noqa: E402
+from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
+                                 resample_indices)
 from mapgpt_local.rundir import PREDS  # noqa: E402
 
 
@@ -334,6 +338,33 @@ def row_name(label: str) -> str:
     return label.split(" (")[0].replace(", ", "-").replace(" ", "-")
 
 
+# the questions the table asks, each a paired difference (first row minus second)
+QUESTIONS = [
+    ("does the map help?", "trained-map", "trained-without-the-map"),
+    ("does training help?", "trained-map", "base-model"),
+    ("does it still need the grammar?", "trained-map-no-grammar", "trained-map"),
+    ("the navigator against the rule", "trained-map", "rule"),
+    ("the navigator against a random walk", "trained-map", "random"),
+]
+
+
+def question_rows(dirs: dict[str, Path], samples: int = 2000, seed: int = 0) -> list[str]:
+    """One table line per question whose two rows both have runs: the paired
+    difference on the episodes those two finished (often more than every row shares)."""
+    lines = []
+    for question, first, second in QUESTIONS:
+        if first not in dirs or second not in dirs:
+            continue
+        report = build_report([dirs[second], dirs[first]], samples=samples, seed=seed)
+        cells = " | ".join(difference_cell(report.rows[1], k) for k in ("sr", "osr", "spl"))
+        lines.append(f"| {question} | {first} − {second} | {len(report.common)} | {cells} |")
+    if not lines:
+        return []
+    return ["Each question on the episodes its two rows have both finished (paired per episode; 95% bootstrap "
+            f"interval, {samples} resamples, seed {seed}; * when it excludes 0):", "",
+            "| question | difference | episodes | ΔSR | ΔOSR | ΔSPL |", "|---|---|---|---|---|---|", *lines, ""]
+
+
 def compare(args) -> list[str]:
     sections = []
     for task in args.tasks.split(","):
@@ -372,6 +403,7 @@ def compare(args) -> list[str]:
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
                          "random pick among the same options in the same states:", "",
                          "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
+        sections += question_rows({d.name: d for d in dirs})
         missing = [label for label, _ in grid if label not in labels.values() and label not in unstarted]
         if missing:
             sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]

@@ -168,6 +168,13 @@ def _fmt(value, digits: int = 1) -> str:
     return str(value)
 
 
+def difference_cell(row: dict, key: str) -> str:
+    """A row's paired difference in ``key`` with its interval, starred when it excludes 0."""
+    low, high = row[f"{key}_diff_ci_low"], row[f"{key}_diff_ci_high"]
+    star = "*" if low > 0 or high < 0 else ""
+    return f"{row[key + '_diff']:+.1f} [{low:+.1f}, {high:+.1f}]{star}"
+
+
 def render_markdown(report: Report) -> str:
     header = ["run", *report.differing, "n", *(LABELS[k] for k in SHOWN), "code"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -185,11 +192,7 @@ def render_markdown(report: Report) -> str:
         lines += ["", f"Paired differences against {base} (per episode; 95% interval; * when it excludes 0):", "",
                   "| run | ΔSR | ΔOSR | ΔSPL |", "|---|---|---|---|"]
         for row in report.rows[1:]:
-            cells = [row["run"]]
-            for k in INTERVAL_KEYS:
-                low, high = row[f"{k}_diff_ci_low"], row[f"{k}_diff_ci_high"]
-                star = "*" if low > 0 or high < 0 else ""
-                cells.append(f"{row[k + '_diff']:+.1f} [{low:+.1f}, {high:+.1f}]{star}")
+            cells = [row["run"], *(difference_cell(row, k) for k in INTERVAL_KEYS)]
             lines.append("| " + " | ".join(cells) + " |")
     lines += [""] + [f"- {n}" for n in report.notes]
     return "\n".join(lines) + "\n"

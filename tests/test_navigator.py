@@ -128,6 +128,37 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     table = [line for line in text.splitlines() if line.startswith("| rule |") or line.startswith("| random |")]
     assert len(table) == 4  # rule: metrics and decisions; random: metrics and the paired difference to rule
     assert not list((tmp_path / "rows" / "r2r").glob("trained*"))
+    assert "| question |" not in text  # no question has both of its rows
+
+
+def test_compare_asks_each_question_on_the_episodes_its_two_rows_share(tmp_path):
+    """The questions table pairs two rows on the episodes both finished, whatever the
+    other rows have: here the navigator's row (3 episodes) against the rule (21) and
+    the random walk (5), with differences equal to ``report`` of the two runs."""
+    from mapgpt_local.report import build_report, difference_cell
+
+    rows = tmp_path / "rows" / "r2r"
+    assert cli("run", "--backend", "rule", "--output", rows / "rule", "--quiet") == 0
+    assert cli("run", "--agent", "random", "--output", rows / "random", "--limit", "5", "--quiet") == 0
+    # a stand-in for the navigator's row: a run of another seed, so its walk differs
+    assert cli("run", "--agent", "random", "--seed", "7", "--output", rows / "trained-map", "--limit", "3", "--quiet") == 0
+    out = tmp_path / "table.md"
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "compare", "--map-adapter", "none.gguf",
+                           "--tasks", "r2r", "--runs-dir", str(tmp_path / "rows"), "--no-run", "--output", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    lines = {line.split(" | ")[0]: line for line in out.read_text().splitlines() if line.startswith("| the navigator")}
+    assert set(lines) == {"| the navigator against the rule", "| the navigator against a random walk"}
+    for question, other in (("| the navigator against the rule", "rule"), ("| the navigator against a random walk", "random")):
+        expected = build_report([rows / other, rows / "trained-map"], samples=2000, seed=0).rows[1]
+        cells = [c.strip() for c in lines[question].strip("|").split(" | ")]
+        assert cells[1:3] == [f"trained-map − {other}", "3"]
+        assert cells[3:] == [difference_cell(expected, k) for k in ("sr", "osr", "spl")]
+        # first row minus second, by hand from the two runs' own per-episode scores
+        sr = {name: {r["instr_id"]: 100.0 * float(r["scores"]["sr"]) for r in map(json.loads, (rows / name / "preds.jsonl").open())}
+              for name in ("trained-map", other)}
+        by_hand = sum(v - sr[other][e] for e, v in sr["trained-map"].items()) / 3
+        assert cells[3].startswith(f"{by_hand:+.1f} [")
 
 
 def test_training_prompts_are_the_prompts_run_sends(tmp_path):
