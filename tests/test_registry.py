@@ -10,7 +10,8 @@ from mapgpt_local.llm.registry import ModelRegistry
 
 def test_shipped_registry_resolves_defaults_and_names():
     reg = ModelRegistry.load()
-    assert reg.resolve(None, "llama-cpp").name == "gemma3-270m"
+    assert reg.resolve(None, "llama-cpp").name == "gemma3-270m-nav" and reg.resolve(None, "llama-cpp").lora_path().is_file()
+    assert reg.resolve(None, "transformers").name == "gemma3-270m-nav-hf"
     spec = reg.resolve("gemma3-270m-hf", "transformers")
     assert spec.gguf and spec.backend == "transformers"
     with pytest.raises(ModelError, match="is for backend 'llama-cpp', not 'transformers'"):
