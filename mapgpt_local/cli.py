@@ -152,7 +152,12 @@ def build_parser() -> argparse.ArgumentParser:
     add_server_args(make.add_argument_group("--backend openai"))
 
     tr = sub.add_parser("train", help="LoRA-train a navigator on make-data rows (transformers + peft, CPU; resumable)")
-    tr.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
+    tr.add_argument("--data", type=Path, required=True, nargs="+", metavar="FOLDER",
+                    help="make-data folders (train.jsonl; the first one's heldout.jsonl validates): several "
+                         "train on all their rows, in the order given (a DAgger round with the rounds before it)")
+    tr.add_argument("--init-adapter", type=Path, default=None, metavar="ADAPTER",
+                    help="start from this LoRA (a peft folder, e.g. <output>/adapter, or a LoRA GGUF such as "
+                         "models/gemma3-270m-nav/adapter.gguf) instead of peft's initialisation; same --rank, --alpha")
     tr.add_argument("--output", type=Path, required=True, help="training folder (resumed when it holds a checkpoint)")
     tr.add_argument("--model", default=None, help="transformers registry name or path of a base model (default: the registry's base, gemma3-270m-hf, from the GGUF)")
     tr.add_argument("--variant", default="map", help="the make-data variant to train on (map, no-map, no-planning)")
@@ -342,14 +347,19 @@ def cmd_train(args) -> int:
     from .navigator import train as training
 
     spec = ModelRegistry.load().resolve_base(args.model, backend="transformers")
-    data = args.data / "train.jsonl" if args.data.is_dir() else args.data
-    heldout = data.parent / "heldout.jsonl"
+    data = [d / "train.jsonl" if d.is_dir() else d for d in args.data]
+    for d in data:
+        if not d.is_file():
+            raise MapGPTError(f"training data {d} does not exist (mapgpt-local make-data writes it)")
+    if args.init_adapter is not None and not args.init_adapter.exists():
+        raise MapGPTError(f"--init-adapter {args.init_adapter} does not exist")
+    heldout = data[0].parent / "heldout.jsonl"
     heldout = heldout if heldout.is_file() and heldout.stat().st_size and args.val_rows else None
     path = spec.locate()
-    settings = training.settings_for(data, path, variant=args.variant, seed=args.seed, steps=args.steps,
-                                     batch=args.batch, lr=args.lr, rank=args.rank, alpha=args.alpha,
-                                     precision=args.precision, max_rows=args.max_rows,
-                                     decision_weight=args.decision_weight)
+    settings = training.settings_for(data, path, init_adapter=args.init_adapter, variant=args.variant,
+                                     seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr,
+                                     rank=args.rank, alpha=args.alpha, precision=args.precision,
+                                     max_rows=args.max_rows, decision_weight=args.decision_weight)
     training.check_settings(args.output, settings)  # a mismatch is refused before the model loads
     training.set_threads(args.threads)
     model, engine = hf.load_for_training(spec)

@@ -423,6 +423,42 @@ def test_killed_training_resumes_to_the_same_adapter(tiny, tmp_path):
     assert all((a[k] == b[k]).all() for k in a)
 
 
+def test_training_continues_from_an_adapter_on_several_data_folders(tiny, tmp_path):
+    """--init-adapter starts from a trained LoRA (its first loss is the one that
+    adapter reaches, below a fresh start's); several --data folders train on all
+    their rows, and both join the settings a resume must match."""
+    model_dir, data = tiny
+    fixed = ("--max-rows", "2", "--lr", "0.05", "--rank", "16", "--checkpoint-every", "4")
+    first, fresh, second = tmp_path / "first", tmp_path / "fresh", tmp_path / "second"
+    assert _train(model_dir, data, first, "--steps", "8", *fixed) == 0
+    assert _train(model_dir, data, fresh, "--steps", "1", *fixed) == 0
+    assert _train(model_dir, data, second, "--steps", "1", "--init-adapter", first / "adapter", *fixed) == 0
+
+    def losses(out):
+        return [h["loss"] for h in json.loads((out / "checkpoint" / "history.json").read_text())["steps"]]
+
+    assert losses(fresh)[0] == pytest.approx(losses(first)[0], rel=1e-5)
+    assert losses(second)[0] < min(losses(first))
+    settings = json.loads((second / "settings.json").read_text())
+    assert settings["init_adapter"] == str((first / "adapter").resolve()) and len(settings["init_sha256"]) == 64
+    assert _train(model_dir, data, second, "--steps", "1", *fixed) == 2  # a resume without it: refused
+    assert _train(model_dir, data, tmp_path / "r", "--steps", "1", "--init-adapter", first / "adapter",
+                  "--max-rows", "2", "--rank", "8") == 2  # the adapter's rank is 16
+
+    both = tmp_path / "both"
+    assert cli("train", "--model", model_dir, "--data", data, data, "--output", both, "--batch", "2",
+               "--steps", "1", "--quiet", "--threads", "1") == 0
+    settings = json.loads((both / "settings.json").read_text())
+    assert settings["data"] == [str((data / "train.jsonl").resolve())] * 2 and len(settings["data_sha256"]) == 2
+    from mapgpt_local.navigator.train import TrainSettings, load_rows, training_rows
+
+    one = load_rows(data / "train.jsonl", "map")
+    rows = training_rows(TrainSettings(**{**settings, "data": tuple(settings["data"]),
+                                          "data_sha256": tuple(settings["data_sha256"]),
+                                          "targets": tuple(settings["targets"])}))
+    assert [r["id"] for r in rows] == [r["id"] for r in one] * 2
+
+
 # --- the adapter in the run ------------------------------------------------
 
 @pytest.fixture(scope="module")
@@ -505,6 +541,34 @@ def test_transformers_takes_the_lora_gguf_back(tiny_lora, tmp_path):
         with torch.no_grad():
             got = with_adapter(fresh, adapter)(input_ids=tokens).logits[0].numpy()
         assert np.abs(got - want).max() < tolerance
+
+
+def test_a_training_can_start_from_the_lora_gguf(tiny_lora, tmp_path):
+    """The exported GGUF and the peft folder it came from start a training at the
+    same LoRA weights (the peft adapter's logits); another rank is refused."""
+    import numpy as np
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    from mapgpt_local.errors import MapGPTError
+    from mapgpt_local.navigator.train import TrainSettings, attach_lora, initial_lora, load_initial_lora
+
+    base, peft_model, lora = tiny_lora
+    tokens = torch.tensor([[1, 300, 310, 320, 305, 340, 299, 350]])
+    with torch.no_grad():
+        want = peft_model(input_ids=tokens).logits[0].numpy()
+    settings = TrainSettings(data="", data_sha256="", model="", model_sha256="", rank=4, alpha=8)
+    for adapter in (lora, lora.parent / "adapter"):
+        fresh = AutoModelForCausalLM.from_pretrained(base.parent, gguf_file=base.name, dtype=torch.float32)
+        state = initial_lora(fresh, adapter, settings)
+        model = attach_lora(fresh, settings)
+        load_initial_lora(model, state, str(adapter))
+        with torch.no_grad():
+            got = model(input_ids=tokens).logits[0].numpy()
+        assert np.abs(got - want).max() < 1e-4, adapter
+    fresh = AutoModelForCausalLM.from_pretrained(base.parent, gguf_file=base.name, dtype=torch.float32)
+    with pytest.raises(MapGPTError, match="rank 4"):
+        initial_lora(fresh, lora, TrainSettings(data="", data_sha256="", model="", model_sha256="", rank=8))
 
 
 def test_run_with_lora_is_exact_across_parallel_and_joins_the_identity(tiny_lora, tmp_path):

@@ -121,13 +121,12 @@ def _unpermute(rows: np.ndarray, n_head: int) -> np.ndarray:
     return rows.reshape(n_head, rows.shape[0] // n_head // 2, 2, *rows.shape[1:]).swapaxes(1, 2).reshape(rows.shape)
 
 
-def apply_lora_gguf(model, path: Path):
-    """``model`` (a transformers causal LM) with a llama.cpp LoRA GGUF applied through
-    peft and merged: the inverse of ``export_lora``, so one adapter file serves both
-    backends."""
+def read_lora_gguf(model, path: Path) -> tuple[int, float, list[str], dict]:
+    """A llama.cpp LoRA GGUF as peft sees it for ``model`` (a transformers causal
+    LM): rank, alpha, the names of the linear layers it adapts, and its state dict
+    (peft's key names): the inverse of ``export_lora``."""
     import gguf
     import torch
-    from peft import LoraConfig, get_peft_model, set_peft_model_state_dict
 
     reader = gguf.GGUFReader(str(path))
     kind = reader.fields.get("general.type")
@@ -164,8 +163,17 @@ def apply_lora_gguf(model, path: Path):
         state[f"base_model.model.{name}.lora_A.weight"] = torch.from_numpy(p["lora_a"])
         state[f"base_model.model.{name}.lora_B.weight"] = torch.from_numpy(np.ascontiguousarray(b))
     alpha = float(reader.fields["adapter.lora.alpha"].contents())
-    peft_model = get_peft_model(model, LoraConfig(r=ranks.pop(), lora_alpha=alpha, lora_dropout=0.0,
-                                                  target_modules=sorted(pairs)))
+    return ranks.pop(), alpha, sorted(pairs), state
+
+
+def apply_lora_gguf(model, path: Path):
+    """``model`` (a transformers causal LM) with a llama.cpp LoRA GGUF applied through
+    peft and merged, so one adapter file serves both backends."""
+    from peft import LoraConfig, get_peft_model, set_peft_model_state_dict
+
+    rank, alpha, modules, state = read_lora_gguf(model, path)
+    peft_model = get_peft_model(model, LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=0.0,
+                                                  target_modules=modules))
     result = set_peft_model_state_dict(peft_model, state)
     if getattr(result, "unexpected_keys", None):
         raise MapGPTError(f"{path}: peft did not take {', '.join(result.unexpected_keys[:3])}")

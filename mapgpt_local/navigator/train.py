@@ -39,8 +39,8 @@ CHECKPOINT = "checkpoint"
 class TrainSettings:
     """What the trained adapter depends on (a resume must match every field)."""
 
-    data: str
-    data_sha256: str
+    data: str | tuple[str, ...]  # a make-data file, or several in order (a DAgger round's rows with the earlier rounds')
+    data_sha256: str | tuple[str, ...]
     model: str
     model_sha256: str
     variant: str = "map"
@@ -54,6 +54,8 @@ class TrainSettings:
     precision: str = "float32"  # or bfloat16 (autocast)
     max_rows: int | None = None
     decision_weight: float = 1.0  # the loss weight of the choice's tokens (decision_spans), the rest 1
+    init_adapter: str | None = None  # the LoRA the training starts from (a peft folder or a LoRA GGUF), else peft's init
+    init_sha256: str | None = None
 
 
 @dataclass(frozen=True)
@@ -322,6 +324,66 @@ def load_rows(path: Path, variant: str, max_rows: int | None = None) -> list[dic
     return rows[:max_rows] if max_rows else rows
 
 
+def data_files(settings: TrainSettings) -> list[Path]:
+    return [Path(settings.data)] if isinstance(settings.data, str) else [Path(d) for d in settings.data]
+
+
+def training_rows(settings: TrainSettings) -> list[dict]:
+    """Every data file's rows of the variant, each file's by id, the files in order."""
+    rows = [r for path in data_files(settings) for r in load_rows(path, settings.variant)]
+    return rows[:settings.max_rows] if settings.max_rows else rows
+
+
+def adapter_digest(path: Path) -> str:
+    path = Path(path)
+    return file_digest(path / "adapter_model.safetensors" if path.is_dir() else path)
+
+
+def initial_lora(model, path: Path, settings: TrainSettings) -> dict:
+    """The state dict of the LoRA a training starts from, read for ``model`` (the
+    base, before peft wraps it), refused unless its rank, alpha and adapted layers
+    are the ones ``settings`` trains."""
+    path = Path(path)
+    if path.is_file():
+        from .lora_gguf import read_lora_gguf
+
+        rank, alpha, modules, state = read_lora_gguf(model, path)
+    else:
+        config_file, weights = path / "adapter_config.json", path / "adapter_model.safetensors"
+        if not (config_file.is_file() and weights.is_file()):
+            raise MapGPTError(f"--init-adapter {path} is neither a LoRA GGUF nor a peft adapter folder "
+                              "(adapter_config.json and adapter_model.safetensors)")
+        from safetensors.torch import load_file
+
+        config = json.loads(config_file.read_text())
+        rank, alpha, modules = config.get("r"), config.get("lora_alpha"), config.get("target_modules") or []
+        modules = [modules] if isinstance(modules, str) else modules
+        state = load_file(str(weights))
+    if (rank, float(alpha)) != (settings.rank, float(settings.alpha)):
+        raise MapGPTError(f"--init-adapter {path} has LoRA rank {rank} and alpha {alpha}; this training has "
+                          f"--rank {settings.rank} --alpha {settings.alpha}: give the adapter's")
+    present = {name.rsplit(".", 1)[-1] for name, _ in model.named_modules()}
+    wanted = {t for t in settings.targets if t in present}
+    theirs = {m.rsplit(".", 1)[-1] for m in modules}
+    if theirs != wanted:
+        raise MapGPTError(f"--init-adapter {path} adapts {', '.join(sorted(theirs))}; this training adapts "
+                          f"{', '.join(sorted(wanted))}")
+    return state
+
+
+def load_initial_lora(model, state: dict, path: str) -> None:
+    """Set ``model``'s (peft-wrapped) LoRA weights to ``state``: every one of them."""
+    from peft import set_peft_model_state_dict
+
+    result = set_peft_model_state_dict(model, state)
+    if getattr(result, "unexpected_keys", None):
+        raise MapGPTError(f"--init-adapter {path}: this model has no {', '.join(result.unexpected_keys[:3])}")
+    missing = set(lora_state(model)) - set(state)
+    if missing:
+        raise MapGPTError(f"--init-adapter {path} holds {len(state)} of the {len(lora_state(model))} LoRA tensors "
+                          f"this training has (none for {sorted(missing)[0]})")
+
+
 def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path | None = None,
           val_rows: int = 16, checkpoint_every: int = 25, time_budget: float | None = None,
           stop_at: int | None = None, progress: bool = True) -> dict:
@@ -333,15 +395,19 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     from tqdm import tqdm
 
     check_settings(output, settings)
-    rows = load_rows(Path(settings.data), settings.variant, settings.max_rows)
-    samples = encode(rows, engine)
+    samples = encode(training_rows(settings), engine)
     val = encode(load_rows(heldout, settings.variant)[:val_rows], engine) if heldout else []
+    resumed = _read_checkpoint(output)
+    start = None
+    if settings.init_adapter and resumed is None:
+        start = initial_lora(model, Path(settings.init_adapter), settings)
     torch.manual_seed(settings.seed)
     model = attach_lora(model, settings)
+    if start is not None:
+        load_initial_lora(model, start, settings.init_adapter)
     optimizer = torch.optim.AdamW(trainable(model), lr=settings.lr, weight_decay=0.0)
     loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight)
     step, history = 0, History()
-    resumed = _read_checkpoint(output)
     if resumed is not None:
         state, history = resumed
         from peft import set_peft_model_state_dict
@@ -449,10 +515,17 @@ def plot_losses(history: History, path: Path) -> None:
     plt.close(fig)
 
 
-def settings_for(data: Path, model_path: Path, **kwargs) -> TrainSettings:
-    data = Path(data)
-    return TrainSettings(data=str(data.resolve()), data_sha256=file_digest(data), model=str(model_path),
-                         model_sha256=path_digest(model_path), **kwargs)
+def settings_for(data: Path | list[Path], model_path: Path, *, init_adapter: Path | None = None,
+                 **kwargs) -> TrainSettings:
+    """``data``: one make-data file, or several (their rows in that order)."""
+    files = [Path(d) for d in data] if isinstance(data, (list, tuple)) else [Path(data)]
+    names = tuple(str(f.resolve()) for f in files)
+    digests = tuple(file_digest(f) for f in files)
+    if init_adapter is not None:
+        kwargs.update(init_adapter=str(Path(init_adapter).resolve()), init_sha256=adapter_digest(init_adapter))
+    return TrainSettings(data=names[0] if len(files) == 1 else names,
+                         data_sha256=digests[0] if len(files) == 1 else digests,
+                         model=str(model_path), model_sha256=path_digest(model_path), **kwargs)
 
 
 def set_threads(threads: int | None) -> None:
