@@ -5,6 +5,7 @@
                                      [--tasks r2r,reverie] [--only ROWS] [--no-run] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
                                     [--output FILE] [-- RUN FLAGS]
+    python eval/navigator.py training --training NAME=DIR [NAME=DIR ...] [--up-to N] [--output FILE]
 
 ``curve``: every snapshot of a training run (``DIR/snapshots/step-N``) exported to a
 LoRA GGUF and run on ``--episodes`` seeded episodes of the training data's held-out
@@ -20,7 +21,10 @@ finished. ``states``: each adapter (``base`` for none)
 answers the prompts of a make-data folder's held-out rows (train scans, the expert's
 own states, byte for byte the run's prompts) under the run's constraint, and is
 scored on whether its action is the expert's label: the same states for every
-adapter, so differences are paired. Runs are kept under ``--runs-dir`` and resumed.
+adapter, so differences are paired. ``training``: training runs side by side (the
+settings that differ, seconds per step, samples an hour, the loss, the held-out
+validation loss at common checkpoints), e.g. float32 against bfloat16 autocast.
+Runs are kept under ``--runs-dir`` and resumed.
 """
 
 from __future__ import annotations
@@ -39,6 +43,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
+from mapgpt_local.navigator.train import data_files  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
                                  resample_indices)
@@ -256,7 +261,7 @@ def head(title: str, started: float, note: str | None) -> list[str]:
 def curve(args) -> list[str]:
     train_dir = args.train
     settings = json.loads((train_dir / "settings.json").read_text())
-    data_dir = Path(settings["data"]).parent
+    data_dir = data_files(settings)[0].parent  # its held-out rows validated the training
     summary = json.loads((data_dir / "summary.json").read_text())
     held = summary["holdout_scans"]
     if not held:
@@ -410,9 +415,50 @@ def compare(args) -> list[str]:
     return sections
 
 
+def trainings(args) -> list[str]:
+    """Training runs side by side over their first ``--up-to`` steps: what differs in
+    their settings, seconds per step and samples an hour, the training loss, and the
+    held-out validation figures at the steps every run checkpointed."""
+    runs = {}
+    for item in args.training:
+        name, _, folder = item.partition("=")
+        folder = Path(folder or name)
+        history_file = folder / "checkpoint" / "history.json"
+        if not history_file.is_file():
+            sys.exit(f"{folder} holds no training checkpoint ({history_file})")
+        runs[name] = (json.loads((folder / "settings.json").read_text()), json.loads(history_file.read_text()))
+    last = min(max((h["step"] for h in hist["steps"]), default=0) for _, hist in runs.values())
+    up_to = min(args.up_to or last, last)
+    if up_to < 1:
+        sys.exit("a run has no finished step")
+    keys = sorted({k for settings, _ in runs.values() for k in settings})
+    differ = [k for k in keys if len({json.dumps(s.get(k)) for s, _ in runs.values()}) > 1
+              and k not in ("data", "data_sha256", "steps")]
+    rows = []
+    for name, (settings, hist) in runs.items():
+        steps = [h for h in hist["steps"] if h["step"] <= up_to]
+        seconds = sum(h["seconds"] for h in steps)
+        losses = [h["loss"] for h in steps]
+        tail = losses[-min(15, len(losses)):]
+        rows.append(f"| {name} | {', '.join(f'{k} {settings.get(k)}' for k in differ) or '-'} | {len(steps)} | "
+                    f"{seconds / len(steps):.1f} | {3600 * len(steps) * settings['batch'] / seconds:.0f} | "
+                    f"{losses[0]:.3f} | {sum(tail) / len(tail):.3f} |")
+    checked = sorted(set.intersection(*[{v["step"] for v in hist["validation"] if v["step"] <= up_to}
+                                        for _, hist in runs.values()]))
+    names = list(runs)
+    val = [f"| {step} | " + " | ".join(
+        next(f"{v['loss']:.4f}" for v in runs[n][1]["validation"] if v["step"] == step) for n in names) + " |"
+        for step in checked]
+    return [f"Steps 1-{up_to} of each run (the same batches where the seed and batch size agree).", "",
+            "| run | settings that differ | steps | s/step | samples/h | first loss | mean loss, last 15 steps |",
+            "|---|---|---|---|---|---|---|", *rows, "",
+            "Validation loss (answer tokens of the held-out rows) at the steps every run checkpointed:", "",
+            "| step | " + " | ".join(names) + " |", "|---|" + "---|" * len(names), *val, ""]
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("mode", choices=["curve", "compare", "states"])
+    parser.add_argument("mode", choices=["curve", "compare", "states", "training"])
     parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
     parser.add_argument("--train", type=Path, help="curve: the training run's folder")
     parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
@@ -435,6 +481,10 @@ def main() -> int:
     parser.add_argument("--no-run", action="store_true",
                         help="compare: run nothing, tabulate the rows' runs as they stand (a row still running "
                              "shows on the episodes every row has finished)")
+    parser.add_argument("--training", nargs="+", default=[], metavar="NAME=DIR",
+                        help="training: training runs' folders to set side by side")
+    parser.add_argument("--up-to", type=int, default=None,
+                        help="training: compare the first N steps (default: the fewest any run has)")
     parser.add_argument("--note", default=None)
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
     parser.add_argument("--output", type=Path, default=None)
@@ -447,6 +497,10 @@ def main() -> int:
         if not args.train:
             parser.error("curve needs --train DIR")
         body, title = curve(args), "The navigator's learning curve (held-out train scans)"
+    elif args.mode == "training":
+        if not args.training:
+            parser.error("training needs --training NAME=DIR ...")
+        body, title = trainings(args), "Training runs compared"
     elif args.mode == "states":
         if not (args.data and args.adapter):
             parser.error("states needs --data DIR and --adapter NAME=FILE ...")

@@ -1,6 +1,6 @@
 """Copy a trained adapter into models/ with its record, for the registry's navigator.
 
-    python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav]
+    python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav] [--models models]
 
 Takes the training run's finished ``adapter/`` (or snapshot ``step-N``), writes
 ``models/<name>/``: its llama.cpp LoRA GGUF in f16 (``adapter.gguf``, which the
@@ -22,7 +22,12 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.identity import file_digest  # noqa: E402
+from mapgpt_local.navigator.train import data_files  # noqa: E402
 from mapgpt_local.provenance import code_version  # noqa: E402
+
+
+def _as_list(value) -> list:
+    return [value] if isinstance(value, str) else list(value)
 
 
 def _make_data_command(made: dict, output: str) -> str:
@@ -31,7 +36,10 @@ def _make_data_command(made: dict, output: str) -> str:
         if made.get(key):
             flags.append(f"--{key.replace('_', '-')} {made[key]}")
     flags += [f"--seed {made['seed']}", f"--detour {made['detour']}", f"--variants {made['variants']}",
-              f"--holdout-scans {made['holdout_scans']}", f"--output {output}"]
+              f"--holdout-scans {made['holdout_scans']}"]
+    if made.get("student"):
+        flags += ["--student", f"--lora {made['lora']}", f"--beta {made['beta']}"]
+    flags.append(f"--output {output}")
     return "mapgpt-local make-data " + " ".join(flags)
 
 
@@ -40,6 +48,8 @@ def main() -> int:
     parser.add_argument("--train", type=Path, required=True)
     parser.add_argument("--step", type=int, default=None, help="a snapshot (default: the finished adapter)")
     parser.add_argument("--name", default="gemma3-270m-nav")
+    parser.add_argument("--models", type=Path, default=ROOT / "models",
+                        help="the models folder whose registry.json names the entries")
     args = parser.parse_args()
     source = args.train / "snapshots" / f"step-{args.step:05d}" if args.step else args.train / "adapter"
     if not (source / "adapter_model.safetensors").is_file():
@@ -47,10 +57,11 @@ def main() -> int:
     settings = json.loads((args.train / "settings.json").read_text())
     history = json.loads((args.train / "checkpoint" / "history.json").read_text())
     step = args.step or settings["steps"]
-    data_summary = json.loads((Path(settings["data"]).parent / "summary.json").read_text())
+    folders = [f.parent for f in data_files(settings)]
+    summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
     losses = [h for h in history["steps"] if h["step"] <= step]
     seconds = sum(h["seconds"] for h in losses)
-    target = ROOT / "models" / args.name
+    target = args.models / args.name
     if target.exists():
         shutil.rmtree(target)
     target.mkdir(parents=True)
@@ -59,16 +70,19 @@ def main() -> int:
                     "--output", str(target / "adapter.gguf")], cwd=ROOT, check=True, capture_output=True)
     record = {
         "base": "gemma3-270m (Gemma 3 270M base, Q4_K_M GGUF; trained on its transformers dequantisation)",
-        "train_command": (f"mapgpt-local train --data {Path(settings['data']).parent.name} --output "
+        "train_command": (f"mapgpt-local train --data {' '.join(f.name for f in folders)} --output "
                           f"{args.train.name} --steps {settings['steps']} --batch {settings['batch']} "
                           f"--lr {settings['lr']} --rank {settings['rank']} --alpha {settings['alpha']} "
-                          f"--variant {settings['variant']} --seed {settings['seed']}"),
-        "data_command": _make_data_command(data_summary["settings"], Path(settings["data"]).parent.name),
-        "data": {"make_data_settings": {k: data_summary["settings"].get(k) for k in
-                                        ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
-                                         "holdout_scans", "options_layout", "system")},
-                 "rows": data_summary["rows"], "holdout_scans": data_summary["holdout_scans"],
-                 "sha256": settings["data_sha256"]},
+                          f"--variant {settings['variant']} --seed {settings['seed']}"
+                          + (f" --init-adapter {settings['init_adapter']}" if settings.get("init_adapter") else "")),
+        **({"init_adapter_sha256": settings["init_sha256"]} if settings.get("init_adapter") else {}),
+        "data_command": " && ".join(_make_data_command(d["settings"], f.name) for d, f in zip(summaries, folders)),
+        "data": [{"folder": f.name,
+                  "make_data_settings": {k: d["settings"].get(k) for k in
+                                         ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
+                                          "holdout_scans", "student", "beta", "lora", "options_layout", "system")},
+                  "rows": d["rows"], "holdout_scans": d["holdout_scans"], "sha256": digest}
+                 for d, f, digest in zip(summaries, folders, _as_list(settings["data_sha256"]))],
         "steps": step,
         "of_steps": settings["steps"],
         "samples": step * settings["batch"],
@@ -80,7 +94,7 @@ def main() -> int:
         "code": code_version(),
     }
     (target / "training.json").write_text(json.dumps(record, indent=2) + "\n")
-    registry_path = ROOT / "models" / "registry.json"
+    registry_path = args.models / "registry.json"
     registry = json.loads(registry_path.read_text())
     found = 0
     for entry in registry["models"]:

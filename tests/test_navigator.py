@@ -131,6 +131,34 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     assert "| question |" not in text  # no question has both of its rows
 
 
+def test_training_mode_sets_runs_side_by_side_over_their_common_steps(tmp_path):
+    """Two recorded training runs: only the setting that differs is named, speed and
+    loss are over the steps both have, validation at the checkpoints both wrote."""
+    def write(name, precision, seconds, n_steps, val_steps):
+        folder = tmp_path / name
+        (folder / "checkpoint").mkdir(parents=True)
+        settings = {"data": "/d/train.jsonl", "seed": 0, "batch": 8, "steps": 250, "precision": precision}
+        (folder / "settings.json").write_text(json.dumps(settings))
+        history = {"steps": [{"step": i, "loss": 2.0 / i, "seconds": seconds, "tokens": 100}
+                             for i in range(1, n_steps + 1)],
+                   "validation": [{"step": v, "loss": 1.0 / v} for v in val_steps]}
+        (folder / "checkpoint" / "history.json").write_text(json.dumps(history))
+        return f"{name}={folder}"
+
+    out = tmp_path / "t.md"
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "training", "--training",
+                           write("f32", "float32", 36.0, 90, [15, 30, 45, 60, 75, 90]),
+                           write("bf16", "bfloat16", 24.0, 30, [15, 30]), "--output", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "Steps 1-30 of each run" in text
+    mean_last = sum(2.0 / i for i in range(16, 31)) / 15
+    assert f"| f32 | precision float32 | 30 | 36.0 | 800 | 2.000 | {mean_last:.3f} |" in text
+    assert f"| bf16 | precision bfloat16 | 30 | 24.0 | 1200 | 2.000 | {mean_last:.3f} |" in text
+    assert "| 15 | 0.0667 | 0.0667 |" in text and "| 30 | 0.0333 | 0.0333 |" in text and "| 45 |" not in text
+
+
 def test_compare_asks_each_question_on_the_episodes_its_two_rows_share(tmp_path):
     """The questions table pairs two rows on the episodes both finished, whatever the
     other rows have: here the navigator's row (3 episodes) against the rule (21) and

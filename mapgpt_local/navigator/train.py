@@ -324,8 +324,10 @@ def load_rows(path: Path, variant: str, max_rows: int | None = None) -> list[dic
     return rows[:max_rows] if max_rows else rows
 
 
-def data_files(settings: TrainSettings) -> list[Path]:
-    return [Path(settings.data)] if isinstance(settings.data, str) else [Path(d) for d in settings.data]
+def data_files(settings: TrainSettings | dict) -> list[Path]:
+    """The data files of a training's settings (or its ``settings.json``), in order."""
+    data = settings["data"] if isinstance(settings, dict) else settings.data
+    return [Path(data)] if isinstance(data, str) else [Path(d) for d in data]
 
 
 def training_rows(settings: TrainSettings) -> list[dict]:
