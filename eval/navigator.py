@@ -37,13 +37,14 @@ import shlex
 import subprocess
 import sys
 import time
+from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
-from mapgpt_local.navigator.train import data_files  # noqa: E402
+from mapgpt_local.navigator.train import TrainSettings, data_files  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
                                  resample_indices)
@@ -419,6 +420,8 @@ def trainings(args) -> list[str]:
     """Training runs side by side over their first ``--up-to`` steps: what differs in
     their settings, seconds per step and samples an hour, the training loss, and the
     held-out validation figures at the steps every run checkpointed."""
+    # a field added since a run was written holds its default there
+    defaults = json.loads(json.dumps(asdict(TrainSettings(data="", data_sha256="", model="", model_sha256=""))))
     runs = {}
     for item in args.training:
         name, _, folder = item.partition("=")
@@ -426,32 +429,35 @@ def trainings(args) -> list[str]:
         history_file = folder / "checkpoint" / "history.json"
         if not history_file.is_file():
             sys.exit(f"{folder} holds no training checkpoint ({history_file})")
-        runs[name] = (json.loads((folder / "settings.json").read_text()), json.loads(history_file.read_text()))
-    last = min(max((h["step"] for h in hist["steps"]), default=0) for _, hist in runs.values())
+        settings = {**defaults, **json.loads((folder / "settings.json").read_text())}
+        summary = folder / "train.json"
+        code = json.loads(summary.read_text()).get("code") if summary.is_file() else None
+        runs[name] = (settings, json.loads(history_file.read_text()), code)
+    last = min(max((h["step"] for h in hist["steps"]), default=0) for _, hist, _ in runs.values())
     up_to = min(args.up_to or last, last)
     if up_to < 1:
         sys.exit("a run has no finished step")
-    keys = sorted({k for settings, _ in runs.values() for k in settings})
-    differ = [k for k in keys if len({json.dumps(s.get(k)) for s, _ in runs.values()}) > 1
+    keys = sorted({k for settings, _, _ in runs.values() for k in settings})
+    differ = [k for k in keys if len({json.dumps(s.get(k)) for s, _, _ in runs.values()}) > 1
               and k not in ("data", "data_sha256", "steps")]
     rows = []
-    for name, (settings, hist) in runs.items():
+    for name, (settings, hist, code) in runs.items():
         steps = [h for h in hist["steps"] if h["step"] <= up_to]
         seconds = sum(h["seconds"] for h in steps)
         losses = [h["loss"] for h in steps]
         tail = losses[-min(15, len(losses)):]
         rows.append(f"| {name} | {', '.join(f'{k} {settings.get(k)}' for k in differ) or '-'} | {len(steps)} | "
                     f"{seconds / len(steps):.1f} | {3600 * len(steps) * settings['batch'] / seconds:.0f} | "
-                    f"{losses[0]:.3f} | {sum(tail) / len(tail):.3f} |")
+                    f"{losses[0]:.3f} | {sum(tail) / len(tail):.3f} | {describe(code)} |")
     checked = sorted(set.intersection(*[{v["step"] for v in hist["validation"] if v["step"] <= up_to}
-                                        for _, hist in runs.values()]))
+                                        for _, hist, _ in runs.values()]))
     names = list(runs)
     val = [f"| {step} | " + " | ".join(
         next(f"{v['loss']:.4f}" for v in runs[n][1]["validation"] if v["step"] == step) for n in names) + " |"
         for step in checked]
     return [f"Steps 1-{up_to} of each run (the same batches where the seed and batch size agree).", "",
-            "| run | settings that differ | steps | s/step | samples/h | first loss | mean loss, last 15 steps |",
-            "|---|---|---|---|---|---|---|", *rows, "",
+            "| run | settings that differ | steps | s/step | samples/h | first loss | mean loss, last 15 steps | code |",
+            "|---|---|---|---|---|---|---|---|", *rows, "",
             "Validation loss (answer tokens of the held-out rows) at the steps every run checkpointed:", "",
             "| step | " + " | ".join(names) + " |", "|---|" + "---|" * len(names), *val, ""]
 

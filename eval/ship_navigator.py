@@ -73,7 +73,11 @@ def main() -> int:
         "train_command": (f"mapgpt-local train --data {' '.join(f.name for f in folders)} --output "
                           f"{args.train.name} --steps {settings['steps']} --batch {settings['batch']} "
                           f"--lr {settings['lr']} --rank {settings['rank']} --alpha {settings['alpha']} "
-                          f"--variant {settings['variant']} --seed {settings['seed']}"
+                          f"--variant {settings['variant']} --seed {settings['seed']} "
+                          f"--precision {settings['precision']}"
+                          + (f" --max-rows {settings['max_rows']}" if settings.get("max_rows") else "")
+                          + (f" --decision-weight {settings['decision_weight']}"
+                             if settings.get("decision_weight", 1.0) != 1.0 else "")
                           + (f" --init-adapter {settings['init_adapter']}" if settings.get("init_adapter") else "")),
         **({"init_adapter_sha256": settings["init_sha256"]} if settings.get("init_adapter") else {}),
         "data_command": " && ".join(_make_data_command(d["settings"], f.name) for d, f in zip(summaries, folders)),

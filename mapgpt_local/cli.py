@@ -166,7 +166,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--lr", type=bounded(float, 1e-7, 1.0), default=2e-4)
     tr.add_argument("--rank", type=POSITIVE, default=8, help="LoRA rank")
     tr.add_argument("--alpha", type=POSITIVE, default=16, help="LoRA alpha (scale alpha/rank)")
-    tr.add_argument("--precision", default="float32", choices=["float32", "bfloat16"], help="bfloat16: CPU autocast")
+    tr.add_argument("--precision", default="bfloat16", choices=["float32", "bfloat16"],
+                    help="bfloat16: CPU autocast (the default: it trains as float32 does, faster; "
+                         "eval/results/training_precision.md)")
     tr.add_argument("--max-rows", type=POSITIVE, default=None, help="train on the first N rows (by id) only")
     tr.add_argument("--decision-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
                     help="loss weight of the tokens that make the choice (the chosen place's number, the action "

@@ -138,6 +138,8 @@ def test_training_mode_sets_runs_side_by_side_over_their_common_steps(tmp_path):
         folder = tmp_path / name
         (folder / "checkpoint").mkdir(parents=True)
         settings = {"data": "/d/train.jsonl", "seed": 0, "batch": 8, "steps": 250, "precision": precision}
+        if precision == "float32":
+            settings["decision_weight"] = 1.0  # the default a run written before the field has
         (folder / "settings.json").write_text(json.dumps(settings))
         history = {"steps": [{"step": i, "loss": 2.0 / i, "seconds": seconds, "tokens": 100}
                              for i in range(1, n_steps + 1)],
@@ -154,8 +156,8 @@ def test_training_mode_sets_runs_side_by_side_over_their_common_steps(tmp_path):
     text = out.read_text()
     assert "Steps 1-30 of each run" in text
     mean_last = sum(2.0 / i for i in range(16, 31)) / 15
-    assert f"| f32 | precision float32 | 30 | 36.0 | 800 | 2.000 | {mean_last:.3f} |" in text
-    assert f"| bf16 | precision bfloat16 | 30 | 24.0 | 1200 | 2.000 | {mean_last:.3f} |" in text
+    assert f"| f32 | precision float32 | 30 | 36.0 | 800 | 2.000 | {mean_last:.3f} | unknown |" in text
+    assert f"| bf16 | precision bfloat16 | 30 | 24.0 | 1200 | 2.000 | {mean_last:.3f} | unknown |" in text
     assert "| 15 | 0.0667 | 0.0667 |" in text and "| 30 | 0.0333 | 0.0333 |" in text and "| 45 |" not in text
 
 

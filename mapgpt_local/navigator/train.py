@@ -51,7 +51,7 @@ class TrainSettings:
     rank: int = 8
     alpha: int = 16
     targets: tuple[str, ...] = LORA_TARGETS
-    precision: str = "float32"  # or bfloat16 (autocast)
+    precision: str = "bfloat16"  # CPU autocast, or float32
     max_rows: int | None = None
     decision_weight: float = 1.0  # the loss weight of the choice's tokens (decision_spans), the rest 1
     init_adapter: str | None = None  # the LoRA the training starts from (a peft folder or a LoRA GGUF), else peft's init
