@@ -455,7 +455,8 @@ def trainings(args) -> list[str]:
     val = [f"| {step} | " + " | ".join(
         next(f"{v['loss']:.4f}" for v in runs[n][1]["validation"] if v["step"] == step) for n in names) + " |"
         for step in checked]
-    return [f"Steps 1-{up_to} of each run (the same batches where the seed and batch size agree).", "",
+    return [f"Steps 1-{up_to} of each run (the same batches where the seed and batch size agree); code: the "
+            "code of the run's last piece.", "",
             "| run | settings that differ | steps | s/step | samples/h | first loss | mean loss, last 15 steps | code |",
             "|---|---|---|---|---|---|---|---|", *rows, "",
             "Validation loss (answer tokens of the held-out rows) at the steps every run checkpointed:", "",
