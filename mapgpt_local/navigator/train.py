@@ -396,6 +396,9 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     import torch
     from tqdm import tqdm
 
+    from ..provenance import code_version
+
+    code = code_version()  # now: the checkout may move on while a piece runs for hours
     check_settings(output, settings)
     samples = encode(training_rows(settings), engine)
     val = encode(load_rows(heldout, settings.variant)[:val_rows], engine) if heldout else []
@@ -463,26 +466,23 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
                 break
     finally:
         bar.close()
-    from ..provenance import code_version
-
     summary = {"step": step, "steps": settings.steps, "stopped": stopped, "pieces": history.pieces,
-               "code": code_version(),
+               "code": code,
                "this_piece_steps": step - piece_start, "train_seconds": round(history.seconds, 1),
                "samples_per_hour": round(3600 * step * settings.batch / history.seconds, 1) if history.seconds else None,
                "last_loss": history.steps[-1]["loss"] if history.steps else None,
                "validation": history.validation[-1] if history.validation else None}
     if step >= settings.steps:
-        finish(output, model, history, settings)
+        finish(output, model, history, settings, code)
     (output / "train.json").write_text(json.dumps(summary, indent=2) + "\n")
     return summary
 
 
-def finish(output: Path, model, history: History, settings: TrainSettings) -> None:
-    """The adapter (peft format) and the loss curve of a finished run."""
-    from ..provenance import code_version
-
+def finish(output: Path, model, history: History, settings: TrainSettings, code: dict) -> None:
+    """The adapter (peft format) and the loss curve of a finished run; ``code``: the
+    code of the piece that finished it."""
     model.save_pretrained(output / "adapter")
-    meta = {"settings": asdict(settings), "code": code_version(), "train_seconds": round(history.seconds, 1),
+    meta = {"settings": asdict(settings), "code": code, "train_seconds": round(history.seconds, 1),
             "pieces": history.pieces, "final_loss": history.steps[-1]["loss"] if history.steps else None,
             "validation": history.validation}
     (output / "adapter" / "training.json").write_text(json.dumps(meta, indent=2) + "\n")
