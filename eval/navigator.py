@@ -409,10 +409,15 @@ def compare(args) -> list[str]:
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
                          "random pick among the same options in the same states:", "",
                          "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
-        sections += question_rows({d.name: d for d in dirs})
+        # a question is asked of every row with a run, in the table above (--only) or not
+        with_runs = {row_name(label): args.runs_dir / task / row_name(label) for label, _ in grid
+                     if (args.runs_dir / task / row_name(label) / PREDS).is_file()
+                     and (args.runs_dir / task / row_name(label) / PREDS).stat().st_size}
+        sections += question_rows({**with_runs, **{d.name: d for d in dirs}})
         missing = [label for label, _ in grid if label not in labels.values() and label not in unstarted]
         if missing:
-            sections += [f"Not run here (`--only`): {'; '.join(missing)}.", ""]
+            sections += [f"Not in the table above (`--only`): {'; '.join(missing)} (a question still asks of "
+                         "any of them that has a run).", ""]
     return sections
 
 

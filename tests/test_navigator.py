@@ -189,6 +189,14 @@ def test_compare_asks_each_question_on_the_episodes_its_two_rows_share(tmp_path)
               for name in ("trained-map", other)}
         by_hand = sum(v - sr[other][e] for e, v in sr["trained-map"].items()) / 3
         assert cells[3].startswith(f"{by_hand:+.1f} [")
+    # a row left out of the table by --only is still asked its questions
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "compare", "--map-adapter", "none.gguf",
+                           "--tasks", "r2r", "--runs-dir", str(tmp_path / "rows"), "--no-run", "--only", "rule,random",
+                           "--output", str(out)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert "| trained, map |" not in text and "compared on the 5 episodes" in text
+    assert "| the navigator against the rule | trained-map − rule | 3 |" in text
 
 
 def test_training_prompts_are_the_prompts_run_sends(tmp_path):
