@@ -6,6 +6,7 @@
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
                                     [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py training --training NAME=DIR [NAME=DIR ...] [--up-to N] [--output FILE]
+    python eval/navigator.py runs --run NAME=DIR [NAME=DIR ...] [--title T] [--output FILE]
 
 ``curve``: every snapshot of a training run (``DIR/snapshots/step-N``) exported to a
 LoRA GGUF and run on ``--episodes`` seeded episodes of the training data's held-out
@@ -24,6 +25,8 @@ scored on whether its action is the expert's label: the same states for every
 adapter, so differences are paired. ``training``: training runs side by side (the
 settings that differ, seconds per step, samples an hour, the loss, the held-out
 validation loss at common checkpoints), e.g. float32 against bfloat16 autocast.
+``runs``: finished runs (a DAgger round's adapter against the navigator on held-out
+train scans, say) through ``report``, with each one's share of expert decisions.
 Runs are kept under ``--runs-dir`` and resumed.
 """
 
@@ -421,6 +424,29 @@ def compare(args) -> list[str]:
     return sections
 
 
+def runs_side_by_side(args) -> list[str]:
+    """Finished runs (``--run NAME=DIR``) through ``mapgpt-local report``, paired on the
+    episodes all of them finished, and each one's share of expert decisions there."""
+    dirs, names = [], {}
+    for item in args.run:
+        name, _, folder = item.partition("=")
+        folder = Path(folder or name)
+        if not (folder / PREDS).is_file():
+            sys.exit(f"{folder} holds no finished episodes ({PREDS})")
+        dirs.append(folder)
+        names[str(folder)] = name
+    report = build_report(dirs, samples=2000, seed=0)
+    for row in report.rows:
+        row["run"] = names.get(str(Path(row["path"])), row["run"])
+    common = set(report.common)
+    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d) if c.instr_id in common])} |"
+                 for d in dirs]
+    return [render_markdown(report), "",
+            f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "
+            "among the same options in the same states:", "",
+            "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
+
+
 def trainings(args) -> list[str]:
     """Training runs side by side over their first ``--up-to`` steps: what differs in
     their settings, seconds per step and samples an hour, the training loss, and the
@@ -470,7 +496,7 @@ def trainings(args) -> list[str]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("mode", choices=["curve", "compare", "states", "training"])
+    parser.add_argument("mode", choices=["curve", "compare", "states", "training", "runs"])
     parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
     parser.add_argument("--train", type=Path, help="curve: the training run's folder")
     parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
@@ -495,9 +521,12 @@ def main() -> int:
                              "shows on the episodes every row has finished)")
     parser.add_argument("--training", nargs="+", default=[], metavar="NAME=DIR",
                         help="training: training runs' folders to set side by side")
+    parser.add_argument("--run", nargs="+", default=[], metavar="NAME=DIR",
+                        help="runs: run directories to report side by side, the first the reference")
     parser.add_argument("--up-to", type=int, default=None,
                         help="training: compare the first N steps (default: the fewest any run has)")
     parser.add_argument("--note", default=None)
+    parser.add_argument("--title", default=None, help="runs: the page's title")
     parser.add_argument("--runs-dir", type=Path, default=ROOT / "runs" / "navigator")
     parser.add_argument("--output", type=Path, default=None)
     argv = sys.argv[1:]
@@ -509,6 +538,10 @@ def main() -> int:
         if not args.train:
             parser.error("curve needs --train DIR")
         body, title = curve(args), "The navigator's learning curve (held-out train scans)"
+    elif args.mode == "runs":
+        if not args.run:
+            parser.error("runs needs --run NAME=DIR ...")
+        body, title = runs_side_by_side(args), args.title or "Runs compared"
     elif args.mode == "training":
         if not args.training:
             parser.error("training needs --training NAME=DIR ...")

@@ -131,6 +131,26 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     assert "| question |" not in text  # no question has both of its rows
 
 
+def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
+    from mapgpt_local.navigator.agreement import run_choices
+
+    rule, walk = tmp_path / "rule", tmp_path / "walk"
+    assert cli("run", "--backend", "rule", "--output", rule, "--limit", "6", "--quiet") == 0
+    assert cli("run", "--agent", "random", "--output", walk, "--limit", "4", "--quiet") == 0
+    out = tmp_path / "runs.md"
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", f"words={rule}",
+                           f"walk={walk}", "--title", "Two runs", "--output", str(out)],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    text = out.read_text()
+    assert text.startswith("# Two runs") and "| words |" in text and "| walk |" in text
+    assert "compared on the 4 episodes every run finished" in text
+    common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
+    mine = [c for c in run_choices(rule) if c.instr_id in common]
+    share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
+    assert f"| words | {share:.1f} [" in text
+
+
 def test_training_mode_sets_runs_side_by_side_over_their_common_steps(tmp_path):
     """Two recorded training runs: only the setting that differs is named, speed and
     loss are over the steps both have, validation at the checkpoints both wrote."""
