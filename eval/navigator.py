@@ -40,18 +40,27 @@ import shlex
 import subprocess
 import sys
 import time
-from dataclasses import asdict
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
-from mapgpt_local.navigator.train import TrainSettings, data_files  # noqa: E402
+from mapgpt_local.navigator.train import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
                                  resample_indices)
-from mapgpt_local.rundir import PREDS  # noqa: E402
+from mapgpt_local.rundir import PREDS, has_episodes  # noqa: E402
+
+
+def named_path(item: str) -> tuple[str, Path | None]:
+    """``NAME=PATH`` as (NAME, PATH); a bare ``NAME`` as (NAME, None): the caller says
+    what a bare name means (a path named by itself, or ``states``' ``base``)."""
+    name, sep, path = item.partition("=")
+    if not name or (sep and not path):
+        raise argparse.ArgumentTypeError(f"{item!r}: give NAME=PATH")
+    return name, Path(path) if sep else None
 
 
 def run(args: list[str], run_dir: Path) -> dict:
@@ -205,11 +214,10 @@ def states(args) -> list[str]:
 
     rows = heldout_states(args.data, args.variant, args.rows)
     named = []
-    for item in args.adapter:
-        name, _, path = item.partition("=")
-        if not name or (name != "base" and not path):
-            sys.exit(f"--adapter {item!r}: give NAME=FILE.gguf (or base)")
-        named.append((name, Path(path) if path else None))
+    for name, path in args.adapter:
+        if path is None and name != "base":
+            sys.exit(f"--adapter {name!r}: give NAME=FILE.gguf (or base)")
+        named.append((name, path))
     results = {}
     for name, path in named:
         flags = [*args.extra, *(["--lora", str(path)] if path else [])]
@@ -264,7 +272,7 @@ def head(title: str, started: float, note: str | None) -> list[str]:
 
 def curve(args) -> list[str]:
     train_dir = args.train
-    settings = json.loads((train_dir / "settings.json").read_text())
+    settings = recorded_settings(train_dir)
     data_dir = data_files(settings)[0].parent  # its held-out rows validated the training
     summary = json.loads((data_dir / "summary.json").read_text())
     held = summary["holdout_scans"]
@@ -385,8 +393,7 @@ def compare(args) -> list[str]:
         for label, flags in chosen:
             d = args.runs_dir / task / row_name(label)
             if args.no_run:
-                preds = d / PREDS
-                if not preds.is_file() or preds.stat().st_size == 0:
+                if not has_episodes(d):
                     unstarted.append(label)
                     continue
             else:
@@ -414,8 +421,7 @@ def compare(args) -> list[str]:
                          "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
         # a question is asked of every row with a run, in the table above (--only) or not
         with_runs = {row_name(label): args.runs_dir / task / row_name(label) for label, _ in grid
-                     if (args.runs_dir / task / row_name(label) / PREDS).is_file()
-                     and (args.runs_dir / task / row_name(label) / PREDS).stat().st_size}
+                     if has_episodes(args.runs_dir / task / row_name(label))}
         sections += question_rows({**with_runs, **{d.name: d for d in dirs}})
         missing = [label for label, _ in grid if label not in labels.values() and label not in unstarted]
         if missing:
@@ -428,10 +434,9 @@ def runs_side_by_side(args) -> list[str]:
     """Finished runs (``--run NAME=DIR``) through ``mapgpt-local report``, paired on the
     episodes all of them finished, and each one's share of expert decisions there."""
     dirs, names = [], {}
-    for item in args.run:
-        name, _, folder = item.partition("=")
-        folder = Path(folder or name)
-        if not (folder / PREDS).is_file():
+    for name, folder in args.run:
+        folder = folder or Path(name)
+        if not has_episodes(folder):
             sys.exit(f"{folder} holds no finished episodes ({PREDS})")
         dirs.append(folder)
         names[str(folder)] = name
@@ -451,16 +456,13 @@ def trainings(args) -> list[str]:
     """Training runs side by side over their first ``--up-to`` steps: what differs in
     their settings, seconds per step and samples an hour, the training loss, and the
     held-out validation figures at the steps every run checkpointed."""
-    # a field added since a run was written holds its default there
-    defaults = json.loads(json.dumps(asdict(TrainSettings(data="", data_sha256="", model="", model_sha256=""))))
     runs = {}
-    for item in args.training:
-        name, _, folder = item.partition("=")
-        folder = Path(folder or name)
+    for name, folder in args.training:
+        folder = folder or Path(name)
         history_file = folder / "checkpoint" / "history.json"
         if not history_file.is_file():
             sys.exit(f"{folder} holds no training checkpoint ({history_file})")
-        settings = {**defaults, **json.loads((folder / "settings.json").read_text())}
+        settings = recorded_settings(folder)
         summary = folder / "train.json"
         code = json.loads(summary.read_text()).get("code") if summary.is_file() else None
         runs[name] = (settings, json.loads(history_file.read_text()), code)
@@ -507,7 +509,7 @@ def main() -> int:
     parser.add_argument("--data", type=Path, help="states: a make-data folder (its heldout.jsonl)")
     parser.add_argument("--variant", default="map", help="states: the rows' variant")
     parser.add_argument("--rows", type=int, default=None, help="states: the first N held-out rows (seeded order)")
-    parser.add_argument("--adapter", nargs="+", default=[], metavar="NAME=FILE",
+    parser.add_argument("--adapter", nargs="+", type=named_path, default=[], metavar="NAME=FILE",
                         help="states: adapters to compare (base: none), the first is the reference")
     parser.add_argument("--map-adapter", type=Path)
     parser.add_argument("--nomap-adapter", type=Path)
@@ -519,9 +521,9 @@ def main() -> int:
     parser.add_argument("--no-run", action="store_true",
                         help="compare: run nothing, tabulate the rows' runs as they stand (a row still running "
                              "shows on the episodes every row has finished)")
-    parser.add_argument("--training", nargs="+", default=[], metavar="NAME=DIR",
+    parser.add_argument("--training", nargs="+", type=named_path, default=[], metavar="NAME=DIR",
                         help="training: training runs' folders to set side by side")
-    parser.add_argument("--run", nargs="+", default=[], metavar="NAME=DIR",
+    parser.add_argument("--run", nargs="+", type=named_path, default=[], metavar="NAME=DIR",
                         help="runs: run directories to report side by side, the first the reference")
     parser.add_argument("--up-to", type=int, default=None,
                         help="training: compare the first N steps (default: the fewest any run has)")
@@ -569,4 +571,7 @@ def main() -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except MapGPTError as exc:
+        sys.exit(f"error: {exc}")

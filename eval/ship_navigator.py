@@ -1,6 +1,6 @@
 """Copy a trained adapter into models/ with its record, for the registry's navigator.
 
-    python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav] [--models models]
+    python eval/ship_navigator.py --train DIR [--step N] [--name gemma3-270m-nav] [--models models] [--base MODEL]
 
 Takes the training run's finished ``adapter/`` (or snapshot ``step-N``), writes
 ``models/<name>/``: its llama.cpp LoRA GGUF in f16 (``adapter.gguf``, which the
@@ -22,7 +22,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.identity import file_digest  # noqa: E402
-from mapgpt_local.navigator.train import data_files  # noqa: E402
+from mapgpt_local.errors import MapGPTError  # noqa: E402
+from mapgpt_local.navigator.train import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version  # noqa: E402
 
 
@@ -50,26 +51,42 @@ def main() -> int:
     parser.add_argument("--name", default="gemma3-270m-nav")
     parser.add_argument("--models", type=Path, default=ROOT / "models",
                         help="the models folder whose registry.json names the entries")
+    parser.add_argument("--base", default=None,
+                        help="the llama.cpp base model the adapter was trained on (default: the registry's base)")
     args = parser.parse_args()
     source = args.train / "snapshots" / f"step-{args.step:05d}" if args.step else args.train / "adapter"
     if not (source / "adapter_model.safetensors").is_file():
         sys.exit(f"{source} holds no adapter")
-    settings = json.loads((args.train / "settings.json").read_text())
+    try:
+        settings = recorded_settings(args.train)
+    except MapGPTError as exc:
+        sys.exit(str(exc))
     history = json.loads((args.train / "checkpoint" / "history.json").read_text())
     step = args.step or settings["steps"]
     folders = [f.parent for f in data_files(settings)]
     summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
     losses = [h for h in history["steps"] if h["step"] <= step]
     seconds = sum(h["seconds"] for h in losses)
+    registry_path = args.models / "registry.json"
+    registry = json.loads(registry_path.read_text())
+    entries = [e for e in registry["models"] if e["name"] in (args.name, f"{args.name}-hf")]
+    if len(entries) != 2:
+        sys.exit(f"{registry_path} needs entries {args.name} and {args.name}-hf")
     target = args.models / args.name
-    if target.exists():
-        shutil.rmtree(target)
-    target.mkdir(parents=True)
+    # written beside the shipped adapter and swapped in at the end, so a failure leaves it as it was
+    staged = args.models / f".{args.name}.new"
+    if staged.exists():
+        shutil.rmtree(staged)
+    staged.mkdir(parents=True)
     # one f16 LoRA GGUF serves both backends (transformers applies it through peft)
-    subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(source), "--dtype", "f16",
-                    "--output", str(target / "adapter.gguf")], cwd=ROOT, check=True, capture_output=True)
+    export = subprocess.run([sys.executable, "-m", "mapgpt_local", "export-lora", str(source), "--dtype", "f16",
+                             "--output", str(staged / "adapter.gguf"), *(["--base", args.base] if args.base else [])],
+                            cwd=ROOT, capture_output=True, text=True)
+    if export.returncode != 0:
+        shutil.rmtree(staged)
+        sys.exit(f"export-lora of {source} failed:\n{export.stderr}")
     record = {
-        "base": "gemma3-270m (Gemma 3 270M base, Q4_K_M GGUF; trained on its transformers dequantisation)",
+        "base": args.base or "gemma3-270m (Gemma 3 270M base, Q4_K_M GGUF; trained on its transformers dequantisation)",
         "train_command": (f"mapgpt-local train --data {' '.join(f.name for f in folders)} --output "
                           f"{args.train.name} --steps {settings['steps']} --batch {settings['batch']} "
                           f"--lr {settings['lr']} --rank {settings['rank']} --alpha {settings['alpha']} "
@@ -94,20 +111,16 @@ def main() -> int:
         "first_loss": losses[0]["loss"] if losses else None,
         "last_loss": losses[-1]["loss"] if losses else None,
         "validation": [v for v in history["validation"] if v["step"] <= step],
-        "adapter_gguf_sha256": file_digest(target / "adapter.gguf"),
+        "adapter_gguf_sha256": file_digest(staged / "adapter.gguf"),
         "code": code_version(),
     }
-    (target / "training.json").write_text(json.dumps(record, indent=2) + "\n")
-    registry_path = args.models / "registry.json"
-    registry = json.loads(registry_path.read_text())
-    found = 0
-    for entry in registry["models"]:
-        if entry["name"] in (args.name, f"{args.name}-hf"):
-            entry["training"] = {k: record[k] for k in ("train_command", "steps", "of_steps", "samples",
-                                                        "train_seconds", "last_loss")}
-            found += 1
-    if found != 2:
-        sys.exit(f"models/registry.json needs entries {args.name} and {args.name}-hf")
+    (staged / "training.json").write_text(json.dumps(record, indent=2) + "\n")
+    if target.exists():
+        shutil.rmtree(target)
+    staged.rename(target)
+    for entry in entries:
+        entry["training"] = {k: record[k] for k in ("train_command", "steps", "of_steps", "samples",
+                                                    "train_seconds", "last_loss")}
     registry_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(f"wrote {target} (step {step}, {record['samples']} samples, {seconds / 3600:.2f} h)")
     return 0

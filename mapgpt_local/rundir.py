@@ -101,6 +101,12 @@ def read_config(run_dir: Path, *, required: bool = True) -> dict:
     return {**LEGACY_SETTINGS, **config} if "backend" in config else config
 
 
+def has_episodes(run_dir: Path) -> bool:
+    """Whether ``run_dir`` has finished an episode (a non-empty ``preds.jsonl``)."""
+    preds = Path(run_dir) / PREDS
+    return preds.is_file() and preds.stat().st_size > 0
+
+
 def episode_log_path(output: Path, instr_id: str) -> Path:
     return Path(output) / EPISODES / f"{instr_id.replace('/', '_')}.json"
 
@@ -178,7 +184,7 @@ class RunDir:
         Returns a one-line note when other code resumes the run."""
         path = self.file(CONFIG)
         if not path.exists():
-            if self.file(PREDS).is_file() and self.file(PREDS).stat().st_size > 0:
+            if has_episodes(self.path):
                 raise RunDirError(f"{self.path} holds finished episodes ({PREDS}) but no {CONFIG}, so nothing says "
                                   "which settings made them: use a new --output (or restore its config.json)")
             atomic_write_json(path, config, indent=2, sort_keys=True)

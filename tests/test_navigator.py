@@ -149,6 +149,13 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
     assert f"| words | {share:.1f} [" in text
+    for bad in ("words=", "=x"):  # NAME=PATH is checked by the one parser every mode shares
+        done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", bad],
+                              capture_output=True, text=True, timeout=120)
+        assert done.returncode == 2 and f"{bad!r}: give NAME=PATH" in done.stderr
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", str(tmp_path / "none")],
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 1 and "holds no finished episodes" in done.stderr
 
 
 def test_training_mode_sets_runs_side_by_side_over_their_common_steps(tmp_path):
@@ -688,6 +695,56 @@ def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
     assert cli("export-lora", folder, "--base", base, "--output", tmp_path / "x.gguf") == 2
     assert "do not fit" in capsys.readouterr().err
     assert cli("export-lora", tmp_path, "--base", base, "--output", tmp_path / "x.gguf") == 2
+
+
+def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path):
+    """eval/ship_navigator.py on a finished training: the shipped GGUF is export-lora's
+    f16 of the adapter, training.json says how it was made (the commands, steps, time,
+    losses) and both registry entries carry it; a registry without the entries stops
+    it before the shipped folder is touched."""
+    require("torch", "transformers", "peft", "gguf", extra="train")
+    from mapgpt_local.identity import file_digest
+
+    import tiny_gguf
+
+    base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
+    data, trained = tmp_path / "nav-data", tmp_path / "nav-run"
+    make_demo_data(data, "--limit", "2", "--variants", "map")
+    assert cli("train", "--model", base, "--data", data, "--output", trained, "--steps", "2", "--batch", "2",
+               "--checkpoint-every", "1", "--quiet", "--threads", "1") == 0
+    models = tmp_path / "models"
+    models.mkdir()
+    entries = [{"name": "nav", "backend": "llama-cpp"}, {"name": "nav-hf", "backend": "transformers"},
+               {"name": "other", "backend": "llama-cpp"}]
+    (models / "registry.json").write_text(json.dumps({"models": entries}))
+    ship = [sys.executable, str(REPO / "eval" / "ship_navigator.py"), "--train", str(trained), "--name", "nav",
+            "--models", str(models), "--base", str(base)]
+    done = subprocess.run(ship, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    shipped = models / "nav"
+    assert sorted(p.name for p in models.iterdir()) == ["nav", "registry.json"]
+    record = json.loads((shipped / "training.json").read_text())
+    assert cli("export-lora", trained / "adapter", "--base", base, "--dtype", "f16",
+               "--output", tmp_path / "direct.gguf") == 0
+    assert file_digest(shipped / "adapter.gguf") == record["adapter_gguf_sha256"] == file_digest(tmp_path / "direct.gguf")
+    assert record["train_command"] == ("mapgpt-local train --data nav-data --output nav-run --steps 2 --batch 2 "
+                                       "--lr 0.0002 --rank 8 --alpha 16 --variant map --seed 0 --precision bfloat16")
+    assert record["data_command"].startswith("mapgpt-local make-data --dataset ")
+    assert record["data_command"].endswith("--variants map --holdout-scans 0 --output nav-data")
+    history = json.loads((trained / "checkpoint" / "history.json").read_text())
+    assert (record["steps"], record["samples"]) == (2, 4)
+    assert record["last_loss"] == history["steps"][-1]["loss"] and record["first_loss"] == history["steps"][0]["loss"]
+    assert record["train_seconds"] == round(sum(h["seconds"] for h in history["steps"]), 1)
+    assert record["data"][0]["rows"] == json.loads((data / "summary.json").read_text())["rows"]
+    registry = json.loads((models / "registry.json").read_text())["models"]
+    assert [e["training"]["train_command"] for e in registry[:2]] == [record["train_command"]] * 2
+    assert "training" not in registry[2]
+
+    (models / "registry.json").write_text(json.dumps({"models": entries[2:]}))
+    before = (shipped / "adapter.gguf").read_bytes()
+    done = subprocess.run([*ship, "--step", "1"], capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "needs entries nav and nav-hf" in done.stderr
+    assert (shipped / "adapter.gguf").read_bytes() == before and json.loads((shipped / "training.json").read_text()) == record
 
 
 @pytest.mark.llama

@@ -299,21 +299,30 @@ def _read_checkpoint(output: Path):
     return state, history
 
 
+REQUIRED_SETTINGS = ("data", "data_sha256", "model", "model_sha256")
+
+
+def recorded_settings(folder: Path) -> dict:
+    """A training run's ``settings.json``, where a field added since the run was
+    written holds its default."""
+    path = Path(folder) / "settings.json"
+    if not path.is_file():
+        raise MapGPTError(f"{folder} holds no training run ({path} is missing)")
+    defaults = json.loads(json.dumps(asdict(TrainSettings(**{k: "" for k in REQUIRED_SETTINGS}))))
+    return {**{k: v for k, v in defaults.items() if k not in REQUIRED_SETTINGS}, **json.loads(path.read_text())}
+
+
 def check_settings(output: Path, settings: TrainSettings) -> None:
-    path = output / "settings.json"
     mine = json.loads(json.dumps(asdict(settings)))
-    if path.is_file():
-        # a field added since that run was written holds its default there
-        defaults = json.loads(json.dumps(asdict(TrainSettings(data="", data_sha256="", model="", model_sha256=""))))
-        theirs = {**{k: v for k, v in defaults.items() if k not in ("data", "data_sha256", "model", "model_sha256")},
-                  **json.loads(path.read_text())}
+    if (output / "settings.json").is_file():
+        theirs = recorded_settings(output)
         diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
         if diff:
             raise MapGPTError(f"{output} holds a training run with other settings ({', '.join(diff)}): "
                               "use another --output, or the same settings to resume it")
     else:
         output.mkdir(parents=True, exist_ok=True)
-        path.write_text(json.dumps(mine, indent=2) + "\n")
+        (output / "settings.json").write_text(json.dumps(mine, indent=2) + "\n")
 
 
 def load_rows(path: Path, variant: str, max_rows: int | None = None) -> list[dict]:
