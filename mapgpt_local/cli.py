@@ -81,6 +81,10 @@ def add_agent_args(g) -> None:
     g.add_argument("--n-ctx", type=bounded(int, 256), default=None, help="context size (default: the registry's)")
     g.add_argument("--threads", type=POSITIVE, default=None)
     g.add_argument("--grammar-engine", default="llguidance", choices=["llguidance", "gbnf"], help="llama.cpp constraint engine")
+    g.add_argument("--forced-tokens", default="one-at-a-time", choices=["one-at-a-time", "batch"],
+                   help="in-process backends: evaluate the tokens a grammar forces one at a time (a constrained answer "
+                        "is then the unconstrained one wherever the grammar refuses nothing) or in one batch (a little "
+                        "faster; near-tied greedy choices may go the other way; every run before this setting)")
     g.add_argument("--weight-layout", default="plain", choices=["plain", "repacked"],
                    help="llama.cpp text models: plain (answers independent of --parallel) or llama.cpp's CPU repacking "
                         "(faster prompts on some CPUs; --parallel 1 only)")

@@ -30,6 +30,8 @@ def build_backend(args):
             raise MapGPTError("--action-scores needs the logits, which --backend openai does not get")
         if args.lora:
             raise MapGPTError("--lora loads an adapter in-process: a server loads its own (llama-server --lora FILE)")
+        if args.forced_tokens != "one-at-a-time":
+            raise MapGPTError("--forced-tokens is for in-process decoding: a server evaluates its own way")
         return OpenAIBackend.connect(args.base_url, args.model, api_key=args.api_key or os.environ.get("OPENAI_API_KEY"),
                                      dialect=args.server_dialect, endpoint=args.endpoint, n_ctx=args.n_ctx,
                                      grammar_dir=args.grammars, timeout=args.request_timeout, retries=args.retries)
@@ -48,12 +50,12 @@ def build_backend(args):
         return llama_cpp.load(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
                               grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
                               action_scores=args.action_scores, mmproj=args.mmproj, sequences=n,
-                              weight_layout=args.weight_layout, lora=args.lora)
+                              weight_layout=args.weight_layout, lora=args.lora, forced_tokens=args.forced_tokens)
     if name == "transformers":
         from .llm import hf
 
         return hf.load(spec, n_ctx=args.n_ctx, grammar_dir=args.grammars, action_scores=args.action_scores,
-                       lora=args.lora)
+                       lora=args.lora, forced_tokens=args.forced_tokens)
     raise MapGPTError(f"unknown backend {name!r}")
 
 

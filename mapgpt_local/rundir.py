@@ -81,7 +81,7 @@ PROVENANCE_KEYS = frozenset({"code"})
 # Settings that joined the `run` command's identity later, with the value every run
 # made before them had: such a run resumes (and compares) as a run with that value.
 # Only identities written by `run` (they all name their backend) get them.
-LEGACY_SETTINGS = {"weight_layout": "repacked"}
+LEGACY_SETTINGS = {"weight_layout": "repacked", "forced_tokens": "batch"}
 
 
 def read_config(run_dir: Path, *, required: bool = True) -> dict:

@@ -85,6 +85,31 @@ def test_forced_tokens_skip_sampling_and_the_end_token_stops_without_advancing()
     assert matcher.at == 3  # the end token was not given to the matcher
 
 
+class RunMatcher(ListMatcher):
+    """Forces the next ``run`` allowed tokens at once at the positions in ``forced_at``."""
+
+    def __init__(self, allowed, forced_at, run=2):
+        super().__init__(allowed, forced_at)
+        self.run = run
+
+    def forced_tokens(self):
+        return self.allowed[self.at:self.at + self.run] if self.at in self.forced_at else []
+
+
+@pytest.mark.parametrize("mode, fed", [("one-at-a-time", [["x"], ["y"], ["y"], ["x"]]),
+                                       ("batch", [["x"], ["y", "y"], ["x"]])])
+def test_forced_tokens_are_evaluated_as_drawn_ones_unless_batched(mode, fed):
+    source = ScriptedSource(["x", "x", "x", "x", "<eos>"])
+    answer = run(source, RunMatcher(["x", "y", "y", "x", "<eos>"], forced_at={1}), forced_tokens=mode)
+    assert answer.text == "xyyx" and answer.stop_reason == "stop"
+    assert source.fed == [[TOKEN[t] for t in batch] for batch in fed]
+
+
+def test_an_unknown_way_of_feeding_forced_tokens_is_refused():
+    with pytest.raises(ValueError, match="forced_tokens must be one of"):
+        run(ScriptedSource(["x"]), FreeText(), forced_tokens="all")
+
+
 def test_the_budget_cuts_an_answer_short_and_says_so():
     answer = run(ScriptedSource(["x"]), FreeText(), budget=4)
     assert answer.tokens == [TOKEN["x"]] * 4 and answer.stop_reason == "length"

@@ -200,6 +200,72 @@ def test_answers_do_not_depend_on_what_the_cache_held(backend, demo):
     assert all(c.cached_tokens % 64 == 0 for c in after)
 
 
+class _Replay:
+    """A matcher that admits exactly ``tokens`` and forces runs of three of them."""
+
+    def __init__(self, tokens):
+        self.tokens, self.at = tokens, 0
+
+    def forced_tokens(self):
+        return self.tokens[self.at:self.at + 3] if self.at % 5 == 1 else []
+
+    def accepts(self, token):
+        return self.at < len(self.tokens) and token == self.tokens[self.at]
+
+    def mask(self, logits):
+        keep = logits[self.tokens[self.at]]
+        logits[:] = -float("inf")
+        logits[self.tokens[self.at]] = keep
+
+    def advance(self, tokens, text):
+        self.at += len(tokens)
+
+    def done(self):
+        return self.at == len(self.tokens)
+
+
+def test_a_constraint_that_refuses_nothing_leaves_every_logit_as_unconstrained_decoding_had_it(backend, demo):
+    """By default forced tokens are evaluated one at a time, as drawn ones are, so
+    the logits read after them are the unconstrained decoding's, bit for bit (in one
+    batch they are not, and near-tied greedy choices go the other way)."""
+    import numpy as np
+
+    from mapgpt_local.decoding import FreeText, decode_answer
+    from mapgpt_local.llm.local import _Source
+
+    class Recording(_Source):
+        def __init__(self, *a):
+            super().__init__(*a)
+            self.fed, self.seen = 0, {}
+
+        def logits(self):
+            self.seen[self.fed] = out = super().logits()
+            return out.copy()
+
+        def feed(self, tokens):
+            super().feed(tokens)
+            self.fed += len(tokens)
+
+    request = short(varied_requests(demo, 1)[0])
+    prompt = backend.engine.tokenize(backend.engine.chat_prompt(request.system, request.user))
+
+    def decode(matcher):
+        backend.reset_cache()
+        backend.prefill(prompt)
+        source = Recording(backend.sequence, backend.engine.decoder())
+        with backend.sequence.generating():
+            answer = decode_answer(source, matcher, budget=40, temperature=0.0, rng=np.random.default_rng(0))
+        return answer, source.seen
+
+    free, free_logits = decode(FreeText())
+    assert len(free.tokens) > 10
+    forced, forced_logits = decode(_Replay(free.tokens))
+    assert forced.tokens == free.tokens
+    read_after_a_forced_run = [p for p in forced_logits if p % 5 == 4 and p > 1]
+    assert read_after_a_forced_run  # the comparison covers positions right after forced tokens
+    assert all(np.array_equal(forced_logits[p], free_logits[p]) for p in forced_logits)
+
+
 def test_a_killed_and_resumed_run_answers_as_an_uninterrupted_one(tmp_path):
     import json
 

@@ -410,18 +410,19 @@ def test_a_model_error_in_one_episode_is_recorded(tmp_path):
     assert not (out / FAILURES).exists()
 
 
-def test_a_run_made_before_the_weight_layout_setting_resumes_as_repacked(tmp_path):
+@pytest.mark.parametrize("key, default, flag, legacy", [("weight_layout", "plain", "--weight-layout", "repacked"),
+                                                        ("forced_tokens", "one-at-a-time", "--forced-tokens", "batch")])
+def test_a_run_made_before_a_setting_resumes_with_the_value_it_ran_with(tmp_path, key, default, flag, legacy):
     from mapgpt_local.cli import main
 
     out = tmp_path / "run"
     assert main(["run", "--backend", "rule", "--limit", "2", "--output", str(out), "--quiet"]) == 0
     config = json.loads((out / "config.json").read_text())
-    assert config["weight_layout"] == "plain"
-    del config["weight_layout"]  # as written before the setting existed
+    assert config[key] == default
+    del config[key]  # as written before the setting existed
     (out / "config.json").write_text(json.dumps(config))
     assert main(["run", "--backend", "rule", "--limit", "2", "--output", str(out), "--quiet"]) == 2
-    assert main(["run", "--backend", "rule", "--limit", "2", "--weight-layout", "repacked", "--output", str(out),
-                 "--quiet"]) == 0
+    assert main(["run", "--backend", "rule", "--limit", "2", flag, legacy, "--output", str(out), "--quiet"]) == 0
 
 
 def test_a_run_that_slows_down_says_so_once():

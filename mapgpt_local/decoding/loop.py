@@ -25,7 +25,7 @@ class TokenSource(Protocol):
         ...
 
     def feed(self, tokens: list[int]) -> None:
-        """Evaluate ``tokens`` after what the model holds."""
+        """Evaluate ``tokens`` after what the model holds, as one batch."""
         ...
 
     def is_end(self, token: int) -> bool:
@@ -72,19 +72,31 @@ def single_option_scores(labels) -> dict[str, float] | None:
     return {labels[0]: 1.0} if len(labels) == 1 else None
 
 
+FORCED_TOKENS = ("one-at-a-time", "batch")
+
+
 def decode_answer(source: TokenSource, matcher: TokenMatcher, *, budget: int, temperature: float,
                   rng: np.random.Generator, labels=(),
-                  letter_tokens: Callable[[], dict[str, int]] | None = None) -> DecodedAnswer:
+                  letter_tokens: Callable[[], dict[str, int]] | None = None,
+                  forced_tokens: str = "one-at-a-time") -> DecodedAnswer:
     """Generate one answer of at most ``budget`` tokens.
 
-    Tokens the matcher forces are taken without sampling and evaluated in one
-    batch. Otherwise a token is drawn from the raw logits and the full mask is
-    computed only when the matcher refuses it. Both are exact: keeping an allowed
-    draw from p is a draw from p restricted to the allowed set (rejection
-    sampling), and the masked redraw covers the rest. With ``letter_tokens`` (the
-    option letters' token ids, asked for once needed) the options' probabilities
-    are read from the raw logits where the action letter goes.
+    Tokens the matcher forces are taken without sampling. Otherwise a token is
+    drawn from the raw logits and the full mask is computed only when the matcher
+    refuses it. Both are exact: keeping an allowed draw from p is a draw from p
+    restricted to the allowed set (rejection sampling), and the masked redraw
+    covers the rest. With ``letter_tokens`` (the option letters' token ids, asked
+    for once needed) the options' probabilities are read from the raw logits where
+    the action letter goes.
+
+    ``forced_tokens="one-at-a-time"`` evaluates forced tokens as drawn ones are, so
+    an answer is the unconstrained answer wherever the matcher refuses nothing.
+    ``"batch"`` evaluates each run of them at once: a little faster, but a batch
+    sums in another order, and the last-bit differences flip near-tied greedy
+    choices later in the answer and the episode.
     """
+    if forced_tokens not in FORCED_TOKENS:
+        raise ValueError(f"forced_tokens must be one of {FORCED_TOKENS}, not {forced_tokens!r}")
     out: list[int] = []
     text = ""
     scores = single_option_scores(labels) if letter_tokens is not None and labels else None
@@ -108,5 +120,9 @@ def decode_answer(source: TokenSource, matcher: TokenMatcher, *, budget: int, te
         matcher.advance(new, text)
         if matcher.done():
             return DecodedAnswer(out, text, scores, "stop")
-        source.feed(new)
+        if forced_tokens == "batch":
+            source.feed(new)
+        else:
+            for token in new:
+                source.feed([token])
     return DecodedAnswer(out, text, scores, "length")

@@ -288,16 +288,18 @@ class TransformersEngine:
         return ids, 0
 
 
-def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, lora: Path | None = None) -> LocalBackend:
+def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, lora: Path | None = None,
+         forced_tokens: str = "one-at-a-time") -> LocalBackend:
     """``lora``: a LoRA GGUF or a peft adapter folder (default: the registry entry's),
-    applied with peft and merged (same answers, no extra cost)."""
+    applied with peft and merged (same answers, no extra cost). ``forced_tokens``:
+    see ``decoding.loop.decode_answer``."""
     path = spec.locate()
     model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
     lora = lora or spec.lora_path()
     if lora is not None:
         model = with_adapter(model, Path(lora))
     engine = TransformersEngine(model, tokenizer, processor, spec.name, context_size(spec, model, n_ctx), grammar_dir)
-    return LocalBackend(engine, engine.sequence, action_scores)
+    return LocalBackend(engine, engine.sequence, action_scores, forced_tokens)
 
 
 def context_size(spec: ModelSpec, model, n_ctx: int | None = None) -> int:

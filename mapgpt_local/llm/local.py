@@ -124,6 +124,7 @@ class LocalBackend:
     engine: Engine
     sequence: KVSequence
     action_scores: bool = False
+    forced_tokens: str = "one-at-a-time"  # how the decoding loop evaluates forced tokens (decode_answer)
     _letters: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _last_prompt: list[int] = field(default_factory=list, init=False, repr=False)
@@ -150,7 +151,7 @@ class LocalBackend:
 
     def siblings(self) -> list["LocalBackend"]:
         """Backends on the engine's other sequences (same model, same settings)."""
-        return [LocalBackend(self.engine, s, self.action_scores) for s in self.engine.sequences()
+        return [LocalBackend(self.engine, s, self.action_scores, self.forced_tokens) for s in self.engine.sequences()
                 if s is not self.sequence]
 
     # -- tokens -------------------------------------------------------------
@@ -231,7 +232,8 @@ class LocalBackend:
             answer = decode_answer(_Source(self.sequence, self.engine.decoder()), matcher,
                                    budget=request.token_budget(len(tokens), self.context_size),
                                    temperature=request.temperature, rng=np.random.default_rng(request.seed),
-                                   labels=request.option_labels, letter_tokens=letters)
+                                   labels=request.option_labels, letter_tokens=letters,
+                                   forced_tokens=self.forced_tokens)
         return Completion(answer.text, len(tokens), len(answer.tokens), time.perf_counter() - started, cached,
                           answer.option_scores, answer.stop_reason, prefill_seconds)
 
@@ -248,7 +250,7 @@ class _Source:
     def feed(self, tokens: list[int]) -> None:
         if len(tokens) == 1:
             self._sequence.step(tokens[0])
-        else:  # forced tokens: one batch, as a prompt chunk
+        else:  # forced tokens at once (forced_tokens="batch"), as a prompt chunk
             self._sequence.evaluate(tokens)
 
     def is_end(self, token: int) -> bool:

@@ -181,10 +181,11 @@ class LlamaCppEngine:
 
 def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="llguidance", grammar_dir=None,
          action_scores=False, mmproj=None, sequences: int = 1, weight_layout: str = "plain",
-         lora: Path | None = None) -> LocalBackend:
+         lora: Path | None = None, forced_tokens: str = "one-at-a-time") -> LocalBackend:
     """The backend on the first sequence; ``siblings()`` gives the other ``sequences``
     (text prompts only: a multimodal model holds one). ``lora``: a LoRA adapter GGUF
-    applied to every sequence (default: the registry entry's)."""
+    applied to every sequence (default: the registry entry's). ``forced_tokens``:
+    see ``decoding.loop.decode_answer``."""
     try:
         import llama_cpp
     except ImportError:
@@ -208,14 +209,14 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
         # Free the projector while Python can still run the handler's cleanup;
         # left to interpreter shutdown it fails writing to a closed stdout.
         weakref.finalize(engine, llm.close)
-        return LocalBackend(engine, engine.held_sequences[0], action_scores)
+        return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens)
     llm = _load_llama(path, vocab_only=True)
     weights = Weights(path, repacked=weight_layout == "repacked")
     context = SequenceContext(weights, sequences, n_ctx, threads, lora=weights.lora(lora) if lora else None)
     engine = LlamaCppEngine(llm, weights.vocabulary, list(context.sequences), weights=weights, context=context,
                             **settings)
     engine.chat_prompt("system", "user")  # a broken chat template fails here, not in the first episode
-    return LocalBackend(engine, engine.held_sequences[0], action_scores)
+    return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens)
 
 
 def default_threads() -> int:
