@@ -26,6 +26,8 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
+import platform
 import shlex
 import sys
 import time
@@ -167,12 +169,6 @@ def main() -> int:
         print(f"{eid} step {k}: batched=recorded {rows[-1]['batched_is_recorded']}, free=recorded "
               f"{rows[-1]['free_is_recorded']}, one-at-a-time=free {rows[-1]['single_is_free']}", flush=True)
 
-    def count(key):
-        return sum(r[key] for r in rows)
-
-    def mean(key):
-        return sum(r[key] for r in rows) / len(rows) if rows else float("nan")
-
     common = len(set(with_eps) & set(without_eps))
     lines = [
         "# Where the grammar's run and the unconstrained run part",
@@ -183,11 +179,30 @@ def main() -> int:
         f"`{with_cfg['model'] or with_cfg['model_path']}`, LoRA `{with_cfg['lora']}`, temperature 0, "
         f"`--forced-tokens {with_cfg['forced_tokens']}`",
         f"- date: {date.today().isoformat()}; decoding at {args.threads} thread(s)",
+        f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
         "",
         f"1. The grammar would have admitted {admitted} of the {len(free_steps)} unconstrained answers "
         "(pattern, field bounds, an offered letter).",
-        f"2. Of the {common} episodes both runs finished, {same} never part; the other {len(parted)} part first "
-        "in the field " + ", ".join(f"{name} {n}" for name, n in sorted(fields.items(), key=lambda x: -x[1])) + ".",
+        f"2. Of the {common} episodes both runs finished, {same} never part"
+        + (f"; the other {len(parted)} part first in the field "
+           + ", ".join(f"{name} {n}" for name, n in sorted(fields.items(), key=lambda x: -x[1])) if parted else "")
+        + ".",
+    ]
+    if rows:
+        lines += decoded_again(rows)
+    args.output.write_text("\n".join(lines) + "\n")
+    print(f"wrote {args.output}")
+    return 0
+
+
+def decoded_again(rows: list[dict]) -> list[str]:
+    def count(key):
+        return sum(r[key] for r in rows)
+
+    def mean(key):
+        return sum(r[key] for r in rows) / len(rows)
+
+    lines = [
         f"3. The first {len(rows)} parting steps decoded again from their prompts:",
         "",
         "| decoding | answers equal to | count | s/answer (prompt left out) |",
@@ -200,11 +215,8 @@ def main() -> int:
         "| episode | step | batched = record | free = record | one at a time = free |",
         "|---|---|---|---|---|",
     ]
-    lines += [f"| {r['episode']} | {r['step']} | {r['batched_is_recorded']} | {r['free_is_recorded']} | "
-              f"{r['single_is_free']} |" for r in rows]
-    args.output.write_text("\n".join(lines) + "\n")
-    print(f"wrote {args.output}")
-    return 0
+    return lines + [f"| {r['episode']} | {r['step']} | {r['batched_is_recorded']} | {r['free_is_recorded']} | "
+                    f"{r['single_is_free']} |" for r in rows]
 
 
 if __name__ == "__main__":
