@@ -63,6 +63,16 @@ def named_path(item: str) -> tuple[str, Path | None]:
     return name, Path(path) if sep else None
 
 
+def base_model(run_flags: list[str]) -> list[str]:
+    """Flags for the model without the navigator's adapter: the run flags' own
+    ``--model``, else the registry's base (its default model carries the adapter)."""
+    if "--model" in run_flags:
+        return []
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    return ["--model", ModelRegistry.load().bases["llama-cpp"]]
+
+
 def run(args: list[str], run_dir: Path) -> dict:
     """The run's metrics, with ``code``: the code that started it."""
     command = [sys.executable, "-m", "mapgpt_local", "run", *args, "--output", str(run_dir)]
@@ -220,7 +230,7 @@ def states(args) -> list[str]:
         named.append((name, path))
     results = {}
     for name, path in named:
-        flags = [*args.extra, *(["--lora", str(path)] if path else [])]
+        flags = [*args.extra, *(["--lora", str(path)] if path else base_model(args.extra))]
         results[name] = answer_states(rows, flags, args.runs_dir / "states" / f"{name}.jsonl")
     idx = resample_indices(len(rows), 2000, 0)
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
@@ -301,7 +311,7 @@ def curve(args) -> list[str]:
     dirs = []
     if not args.no_base:
         dirs.append(args.runs_dir / "curve" / "step-00000")
-        base = run(select, dirs[-1])
+        base = run([*select, *base_model(select)], dirs[-1])
         rows.append(f"| 0 (base model) | 0 | {cells(base, dirs[-1])} | | | | "
                     f"{base.get('seconds_per_step', 0):.2f} | {base['code']} |")
     for label, flags in (("rule (word overlap)", ["--backend", "rule"]), ("random", ["--agent", "random"])):
@@ -341,9 +351,10 @@ def curve(args) -> list[str]:
             *rows, "", *paired]
 
 
-def compare_grid(task: str, map_adapter: Path, nomap_adapter: Path | None) -> list[tuple[str, list[str]]]:
+def compare_grid(task: str, map_adapter: Path, nomap_adapter: Path | None,
+                 run_flags: list[str] = ()) -> list[tuple[str, list[str]]]:
     """The rows of one task's table: (label, run flags)."""
-    grid = [("base model (Gemma 3 270M)", []), ("trained, map", ["--lora", str(map_adapter)])]
+    grid = [("base model (Gemma 3 270M)", base_model(list(run_flags))), ("trained, map", ["--lora", str(map_adapter)])]
     if nomap_adapter and task == "r2r":
         grid.append(("trained without the map (--no-map)", ["--no-map", "--lora", str(nomap_adapter)]))
     if task == "r2r":
@@ -387,7 +398,7 @@ def compare(args) -> list[str]:
     for task in args.tasks.split(","):
         select = ["--dataset", task, "--data-dir", str(args.data_dir), "--split", "val_unseen",
                   "--sample", str(args.sample), "--seed", "0", *args.extra]
-        grid = compare_grid(task, args.map_adapter, args.nomap_adapter)
+        grid = compare_grid(task, args.map_adapter, args.nomap_adapter, args.extra)
         chosen = [(label, flags) for label, flags in grid if args.only is None or row_name(label) in args.only]
         dirs, labels, unstarted = [], {}, []
         for label, flags in chosen:

@@ -131,6 +131,27 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     assert "| question |" not in text  # no question has both of its rows
 
 
+def test_the_base_model_rows_run_the_registry_base_without_an_adapter():
+    """The default model carries the navigator's adapter, so a base row that named no
+    model would run the navigator: it names the registry's base, or the user's own."""
+    import importlib.util
+
+    from mapgpt_local.cli import build_parser
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    spec = importlib.util.spec_from_file_location("navigator_script", REPO / "eval" / "navigator.py")
+    navigator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(navigator)
+    registry = ModelRegistry.load()
+
+    def adapter(flags):
+        return registry.resolve(build_parser().parse_args(["run", *flags]).model, backend="llama-cpp").lora_path()
+
+    base = dict(navigator.compare_grid("r2r", Path("map.gguf"), None, ["--threads", "1"]))["base model (Gemma 3 270M)"]
+    assert adapter([]) is not None and adapter(base) is None
+    assert navigator.base_model(["--model", "mine.gguf"]) == []
+
+
 def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     from mapgpt_local.navigator.agreement import run_choices
 
