@@ -30,7 +30,6 @@ import os
 import platform
 import shlex
 import sys
-import time
 from datetime import date
 from pathlib import Path
 
@@ -38,9 +37,13 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.decoding.constraint import AnswerConstraint, render_regex  # noqa: E402
+from mapgpt_local.llm.prefill import common_prefix  # noqa: E402
+from mapgpt_local.mapgpt import MapGPTConfig  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 
 FIELDS = ("Thought", "Distance", "New Planning", "Action")
+# not a run option, so not in config.json: the agent's own bound
+DISTANCE_CHARS = next(f.default for f in dataclasses.fields(MapGPTConfig) if f.name == "distance_chars")
 
 
 def episodes(run: Path) -> dict[str, dict]:
@@ -50,7 +53,8 @@ def episodes(run: Path) -> dict[str, dict]:
 def constraint_of(step: dict, config: dict) -> AnswerConstraint:
     return AnswerConstraint(labels=tuple(o["label"] for o in step["options"]), planning=not config["no_planning"],
                             response_format=config["response_format"], thought_chars=config["thought_chars"],
-                            distance_chars=config.get("distance_chars", 40), planning_chars=config["planning_chars"])
+                            distance_chars=config.get("distance_chars", DISTANCE_CHARS),
+                            planning_chars=config["planning_chars"])
 
 
 def grammar_admits(answer: str, c: AnswerConstraint) -> bool:
@@ -79,13 +83,6 @@ def field_at(answer: str, position: int) -> str:
             return current
         offset += len(line) + 1
     return current
-
-
-def first_parting(a: str, b: str) -> int:
-    n = 0
-    while n < min(len(a), len(b)) and a[n] == b[n]:
-        n += 1
-    return n
 
 
 def parting_steps(with_eps: dict, without_eps: dict) -> tuple[list[tuple[str, int]], int]:
@@ -149,7 +146,7 @@ def main() -> int:
     fields: dict[str, int] = {}
     for eid, k in parted:
         a, b = with_eps[eid]["steps"][k]["raw"], without_eps[eid]["steps"][k]["raw"]
-        name = field_at(a, first_parting(a, b))
+        name = field_at(a, common_prefix(a, b))
         fields[name] = fields.get(name, 0) + 1
 
     backend = load_backend(with_cfg, args.threads) if args.steps > 0 else None
