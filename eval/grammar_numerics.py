@@ -38,12 +38,10 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.decoding.constraint import AnswerConstraint, render_regex  # noqa: E402
 from mapgpt_local.llm.prefill import common_prefix  # noqa: E402
-from mapgpt_local.mapgpt import MapGPTConfig  # noqa: E402
+from mapgpt_local.mapgpt import MapGPTConfig, PromptSettings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 
 FIELDS = ("Thought", "Distance", "New Planning", "Action")
-# not a run option, so not in config.json: the agent's own bound
-DISTANCE_CHARS = next(f.default for f in dataclasses.fields(MapGPTConfig) if f.name == "distance_chars")
 
 
 def episodes(run: Path) -> dict[str, dict]:
@@ -51,10 +49,12 @@ def episodes(run: Path) -> dict[str, dict]:
 
 
 def constraint_of(step: dict, config: dict) -> AnswerConstraint:
-    return AnswerConstraint(labels=tuple(o["label"] for o in step["options"]), planning=not config["no_planning"],
-                            response_format=config["response_format"], thought_chars=config["thought_chars"],
-                            distance_chars=config.get("distance_chars", DISTANCE_CHARS),
-                            planning_chars=config["planning_chars"])
+    """The constraint the run put on this step, from its config.json (which has no
+    distance bound: that is not a run option, so the agent's own default)."""
+    settings = MapGPTConfig(prompt=PromptSettings(use_planning=not config["no_planning"],
+                                                  response_format=config["response_format"]),
+                            thought_chars=config["thought_chars"], planning_chars=config["planning_chars"])
+    return settings.answer_constraint(o["label"] for o in step["options"])
 
 
 def grammar_admits(answer: str, c: AnswerConstraint) -> bool:

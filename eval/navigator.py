@@ -172,7 +172,6 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
 
     from mapgpt_local.cli import build_parser
     from mapgpt_local.data import DataDir, demo_data_dir
-    from mapgpt_local.decoding.constraint import AnswerConstraint
     from mapgpt_local.factory import build_agent
     from mapgpt_local.identity import file_digest
     from mapgpt_local.llm.base import CompletionRequest
@@ -201,10 +200,7 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
                 labels = _option_labels(roles["user"])
                 constraint = None
                 if c.constrained:
-                    constraint = AnswerConstraint(labels=tuple(labels), planning=c.prompt.use_planning,
-                                                  response_format=c.prompt.response_format,
-                                                  thought_chars=c.thought_chars, distance_chars=c.distance_chars,
-                                                  planning_chars=c.planning_chars)
+                    constraint = c.answer_constraint(labels)
                 request = CompletionRequest(system=roles.get("system", ""), user=roles["user"], constraint=constraint,
                                             max_tokens=c.max_tokens, temperature=c.temperature,
                                             seed=c.seed + row["step"])

@@ -134,12 +134,10 @@ def check_grammars(config, grammar_dir) -> None:
     one stops the run before it starts, naming the file."""
     import importlib.util
 
-    from .decoding.constraint import AnswerConstraint, render_checked_gbnf, render_json_schema, render_regex
+    from .decoding.constraint import render_checked_gbnf, render_json_schema, render_regex
 
     for response_format in ("text", "json"):
-        example = AnswerConstraint(labels=("A", "B", "C"), planning=config.prompt.use_planning,
-                                   response_format=response_format, thought_chars=config.thought_chars,
-                                   distance_chars=config.distance_chars, planning_chars=config.planning_chars)
+        example = dataclasses.replace(config.answer_constraint("ABC"), response_format=response_format)
         if importlib.util.find_spec("llguidance") is not None:
             render_checked_gbnf(example, grammar_dir)
     render_regex(example, grammar_dir)

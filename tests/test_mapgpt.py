@@ -4,7 +4,9 @@ import math
 import pytest
 
 from mapgpt_local.data import load_episodes
-from mapgpt_local.mapgpt import TopologicalMap, build_action_options, direction_concept, parse_answer
+from mapgpt_local.decoding import AnswerConstraint
+from mapgpt_local.mapgpt import (MapGPTConfig, PromptSettings, TopologicalMap, build_action_options, direction_concept,
+                                 parse_answer)
 from mapgpt_local.mapgpt.agent import shrink_steps
 from mapgpt_local.mapgpt.render import (
     carry_planning,
@@ -112,6 +114,14 @@ def test_count_objects_merges_and_counts():
 def test_parser_accepts_real_model_formats(text, letter):
     a = parse_answer(text, ["A", "B", "C", "D"])
     assert a.ok and a.action == letter
+
+
+def test_the_answer_constraint_carries_every_bound_of_the_config():
+    config = MapGPTConfig(prompt=PromptSettings(use_planning=False, response_format="json"), thought_chars=11,
+                          planning_chars=12, distance_chars=13)
+    assert config.answer_constraint("AC") == AnswerConstraint(
+        labels=("A", "C"), planning=False, response_format="json", thought_chars=11, distance_chars=13,
+        planning_chars=12)
 
 
 def test_parser_fields_and_failures():

@@ -52,6 +52,17 @@ class MapGPTConfig:
     max_images: int | None = None
     over_max_images: str = "drop"
 
+    def answer_constraint(self, labels) -> AnswerConstraint:
+        """The constraint on an answer to a step offering these option letters."""
+        return AnswerConstraint(
+            labels=tuple(labels),
+            planning=self.prompt.use_planning,
+            response_format=self.prompt.response_format,
+            thought_chars=self.thought_chars,
+            distance_chars=self.distance_chars,
+            planning_chars=self.planning_chars,
+        )
+
 
 @dataclass
 class EpisodeState:
@@ -156,7 +167,7 @@ class MapGPTAgent:
         self._observe(observation)
         options = self._options(observation)
         draft = self._draft(observation, options)
-        constraint = self._constraint(options) if self.config.constrained else None
+        constraint = self.config.answer_constraint(o.label for o in options) if self.config.constrained else None
         if self.config.over_max_images == "stop" and self.config.max_images is not None \
                 and len(draft.images) > self.config.max_images:
             record = self._record(observation, options, "", draft.images, None, ParsedAnswer(), [],
@@ -209,17 +220,6 @@ class MapGPTAgent:
         values = step_values(st.episode, st.tmap, options, st.history, st.planning, surroundings, settings, images,
                              step=observation.step)
         return PromptDraft(values, images, droppable)
-
-    def _constraint(self, options: list[ActionOption]) -> AnswerConstraint:
-        c = self.config
-        return AnswerConstraint(
-            labels=tuple(o.label for o in options),
-            planning=c.prompt.use_planning,
-            response_format=c.prompt.response_format,
-            thought_chars=c.thought_chars,
-            distance_chars=c.distance_chars,
-            planning_chars=c.planning_chars,
-        )
 
     def _fit(self, draft: PromptDraft, constraint: AnswerConstraint | None) -> tuple[str, tuple, list[str]]:
         """The user message and its images, shrunk by policy when prompt plus answer
