@@ -1,6 +1,6 @@
 """Training samples an hour on this machine, float32 against bfloat16 autocast.
 
-    python eval/bench_train.py [--data DIR] [--steps 3] [--batch 8] [--threads N]
+    python eval/bench_train.py [--data DIR] [--variant map] [--steps 3] [--batch 8] [--threads N]
 
 Makes demo training data (unless ``--data`` names a make-data folder), loads the
 default Gemma 3 270M from its GGUF into transformers once, then for each precision
@@ -31,6 +31,7 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=8)
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--precisions", default="float32,bfloat16")
+    parser.add_argument("--variant", default="map", help="the make-data variant whose rows are timed (map, no-map, ...)")
     args = parser.parse_args()
 
     import torch
@@ -49,7 +50,7 @@ def main() -> int:
         started = time.monotonic()
         model, engine = hf.load_for_training(ModelRegistry.load().resolve_base(None, backend="transformers"))
         load_seconds = time.monotonic() - started
-        samples = encode(load_rows(data / "train.jsonl", "map"), engine)
+        samples = encode(load_rows(data / "train.jsonl", args.variant), engine)
     figures = {"load_seconds": round(load_seconds, 1), "threads": torch.get_num_threads(), "batch": args.batch,
                "prompt_tokens_mean": round(sum(len(s.prompt) for s in samples) / len(samples), 1),
                "answer_tokens_mean": round(sum(len(s.target) for s in samples) / len(samples), 1)}
@@ -64,10 +65,10 @@ def main() -> int:
             batch = [samples[i] for i in batch_rows(len(samples), args.batch, step, 0)]
             t0 = time.monotonic()
             optimizer.zero_grad(set_to_none=True)
-            total, n = loss_fn.batch(batch, backward=True)
+            got = loss_fn.batch(batch, backward=True)
             optimizer.step()
             seconds.append(time.monotonic() - t0)
-            losses.append(total / n)
+            losses.append(got.loss / got.tokens)
         per_step = sum(seconds[1:]) / max(1, len(seconds) - 1) if len(seconds) > 1 else seconds[0]
         figures[precision] = {"seconds_per_step": round(per_step, 2),
                               "samples_per_hour": round(3600 * args.batch / per_step, 1),

@@ -221,6 +221,9 @@ class AnswerLoss:
                 out = self.decoder(input_ids=torch.tensor([samples[0].prompt[:p]]), use_cache=True)
                 prefix_cache = out.get("cache") or out.get("past_key_values")
         result = BatchLoss(rows=len(samples))
+        # the rows' tails run one at a time on purpose: as one right-padded batch they
+        # gave the same losses but took 20.3 s instead of 16.1 s a step of 8 rows on
+        # 2 CPU cores (eval/bench_train.py --variant no-map)
         for s in samples:
             full = list(s.prompt) + list(s.target)
             ids = torch.tensor([full[p:-1]])
