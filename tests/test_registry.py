@@ -78,3 +78,22 @@ def test_the_llama_cpp_requirement_is_the_version_gate():
     assert pins and all(d.replace("[server]", "") == REQUIREMENT for d in pins)
     assert all(accepted(v) for v in TESTED_VERSIONS)
     assert not accepted("0.3.35") and not accepted("0.4.0") and accepted("0.3.99")
+
+
+def test_every_shipped_adapter_is_in_models_with_its_training_record():
+    """An entry naming a LoRA finds it in models/, beside the training.json that
+    ship_navigator wrote for that very file (its sha256), and the entry's training
+    record is that file's."""
+    from mapgpt_local.identity import file_digest
+
+    reg = ModelRegistry.load()
+    raw = json.loads((Path(__file__).resolve().parents[1] / "models" / "registry.json").read_text())
+    with_adapter = [e for e in raw["models"] if e.get("lora")]
+    assert "gemma3-270m-nav" in {e["name"] for e in with_adapter}
+    for entry in with_adapter:
+        path = reg.resolve(entry["name"], entry["backend"]).lora_path()
+        assert path.is_file(), entry["name"]
+        record = json.loads((path.parent / "training.json").read_text())
+        assert record["adapter_gguf_sha256"] == file_digest(path), entry["name"]
+        assert entry["training"] == {k: record[k] for k in entry["training"]}, entry["name"]
+        assert entry["training"]["train_command"] == record["train_command"]
