@@ -86,14 +86,12 @@ def test_every_shipped_adapter_is_in_models_with_its_training_record():
     record is that file's."""
     from mapgpt_local.identity import file_digest
 
-    reg = ModelRegistry.load()
-    raw = json.loads((Path(__file__).resolve().parents[1] / "models" / "registry.json").read_text())
-    with_adapter = [e for e in raw["models"] if e.get("lora")]
-    assert "gemma3-270m-nav" in {e["name"] for e in with_adapter}
-    for entry in with_adapter:
-        path = reg.resolve(entry["name"], entry["backend"]).lora_path()
-        assert path.is_file(), entry["name"]
+    shipped = [spec for spec in ModelRegistry.load().models.values() if spec.lora]
+    assert "gemma3-270m-nav" in {spec.name for spec in shipped}
+    for spec in shipped:
+        path = spec.lora_path()
+        assert path.is_file(), spec.name
         record = json.loads((path.parent / "training.json").read_text())
-        assert record["adapter_gguf_sha256"] == file_digest(path), entry["name"]
-        assert entry["training"] == {k: record[k] for k in entry["training"]}, entry["name"]
-        assert entry["training"]["train_command"] == record["train_command"]
+        assert record["adapter_gguf_sha256"] == file_digest(path), spec.name
+        assert "train_command" in spec.training, spec.name
+        assert spec.training == {k: record[k] for k in spec.training}, spec.name
