@@ -87,7 +87,7 @@ def test_every_shipped_adapter_is_in_models_with_its_training_record():
     from mapgpt_local.identity import file_digest
 
     shipped = [spec for spec in ModelRegistry.load().models.values() if spec.lora]
-    assert "gemma3-270m-nav" in {spec.name for spec in shipped}
+    assert {"gemma3-270m-nav", "gemma3-270m-nav-nomap"} <= {spec.name for spec in shipped}
     for spec in shipped:
         path = spec.lora_path()
         assert path.is_file(), spec.name
