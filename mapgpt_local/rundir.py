@@ -73,10 +73,12 @@ def atomic_write_json(path: Path, obj, **kw) -> None:
     atomic_write_text(path, dump_json(obj, **kw) + "\n")
 
 
-# Recorded in config.json but not compared: which code made a run. Each finished
+# Recorded in config.json but not compared: which code made a run (each finished
 # episode records its own in preds.jsonl, so a resume by other code is allowed, said
-# in one line, and every row keeps what made it.
-PROVENANCE_KEYS = frozenset({"code"})
+# in one line, and every row keeps what made it) and which directories `merge` put
+# together (a merged run resumes like the single run it stands for, to finish the
+# episodes its parts lacked).
+PROVENANCE_KEYS = frozenset({"code", "merged_from"})
 
 # Settings that joined the `run` command's identity later, with the value every run
 # made before them had: such a run resumes (and compares) as a run with that value.

@@ -83,3 +83,20 @@ def test_bad_shard_flags(capsys):
         with pytest.raises(SystemExit):
             main(["run", "--shard", bad])
         assert "argument --shard" in capsys.readouterr().err
+
+
+def test_a_merged_run_resumes_as_the_single_run_it_stands_for(tmp_path, capsys):
+    base = ["run", "--backend", "rule"]
+    whole, part, merged = tmp_path / "whole", tmp_path / "s1", tmp_path / "merged"
+    assert run_cli(*base, "--output", whole, "--quiet") == 0
+    assert run_cli(*base, "--shard", "1/3", "--output", part, "--quiet") == 0
+    assert run_cli("merge", part, "--output", merged) == 0
+    assert json.loads((merged / "metrics.json").read_text())["missing"] > 0
+    # the same command without --shard finishes the episodes the parts lacked
+    assert run_cli(*base, "--output", merged, "--quiet") == 0
+    assert (merged / "submission.json").read_text() == (whole / "submission.json").read_text()
+    assert json.loads((merged / "config.json").read_text())["merged_from"] == [str(part.resolve())]
+    capsys.readouterr()
+    # but not with other settings
+    assert run_cli(*base, "--seed", "3", "--output", merged, "--quiet") == 2
+    assert "other settings (seed: 0 -> 3)" in capsys.readouterr().err
