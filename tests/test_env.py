@@ -97,3 +97,20 @@ def test_geodesic_distances_and_paths(env):
     assert graph.distance("e", "up") == pytest.approx(3 + 2 + math.hypot(2, 2))
     assert graph.shortest_path("w", "up") == ["w", "c", "n", "up"]
     assert graph.distance("up", "e") == graph.distance("e", "up")
+
+
+def test_a_distance_does_not_depend_on_the_queries_before_it():
+    import networkx as nx
+
+    from mapgpt_local.sim.graph import NavGraph
+
+    # summed from a, 0.1 + 0.2 + 0.3 is 0.6000000000000001; from d it is 0.6
+    def line():
+        g = nx.Graph()
+        g.add_weighted_edges_from([("a", "b", 0.1), ("b", "c", 0.2), ("c", "d", 0.3)])
+        return NavGraph(scan="line", graph=g, positions={v: (0.0, 0.0, 0.0) for v in "abcd"})
+
+    fresh, from_a, from_d = line(), line(), line()
+    from_a.distances_from("a")
+    from_d.distances_from("d")
+    assert fresh.distance("a", "d") == from_a.distance("a", "d") == from_d.distance("a", "d")

@@ -63,11 +63,15 @@ class NavGraph:
         return self._lengths[source]
 
     def distance(self, a: str, b: str) -> float:
-        """Geodesic (shortest-path) distance in metres; inf when unreachable."""
-        self.require(b)
-        if b in self._lengths:  # the graph is undirected: reuse whichever tree exists
-            return self._lengths[b].get(a, math.inf)
-        return self._tree(a).get(b, math.inf)
+        """Geodesic (shortest-path) distance in metres; inf when unreachable.
+
+        Always read from ``b``'s tree (callers pass the goal as ``b``): the two trees of
+        an undirected graph sum a path's edges in opposite orders and can part in the
+        last bit, so reusing whichever tree an earlier query cached would make a score
+        depend on the episodes scored before it.
+        """
+        self.require(a)
+        return self._tree(b).get(a, math.inf)
 
     def distances_from(self, source: str) -> dict[str, float]:
         return self._tree(source)
