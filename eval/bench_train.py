@@ -38,7 +38,10 @@ def main() -> int:
 
     from mapgpt_local.llm import hf
     from mapgpt_local.llm.registry import ModelRegistry
-    from mapgpt_local.navigator.train import AnswerLoss, TrainSettings, attach_lora, batch_rows, encode, load_rows
+    from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.settings import TrainSettings
+    from mapgpt_local.navigator.adapter import attach_lora
+    from mapgpt_local.navigator.samples import batch_rows, encode, load_rows
 
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     with tempfile.TemporaryDirectory() as tmp:

@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
-from mapgpt_local.navigator.train import data_files, recorded_settings  # noqa: E402
+from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
                                  resample_indices)

@@ -5,7 +5,9 @@
 Takes the training run's finished ``adapter/`` (or snapshot ``step-N``), writes
 ``models/<name>/``: its llama.cpp LoRA GGUF in f16 (``adapter.gguf``, which the
 transformers backend applies through peft too), and ``training.json`` (base model,
-the training and data commands, steps, wall time, losses, code). Then sets the
+the training and data commands, steps, wall time, losses, the code of every
+training piece that led to that step, with the patch of any piece run on a changed
+checkout copied beside it, and the code that shipped it). Then sets the
 ``training`` record of the registry entries ``<name>`` and ``<name>-hf``.
 """
 
@@ -23,7 +25,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.identity import file_digest  # noqa: E402
 from mapgpt_local.errors import MapGPTError  # noqa: E402
-from mapgpt_local.navigator.train import data_files, recorded_settings  # noqa: E402
+from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version  # noqa: E402
 
 
@@ -63,6 +65,13 @@ def main() -> int:
         sys.exit(str(exc))
     history = json.loads((args.train / "checkpoint" / "history.json").read_text())
     step = args.step or settings["steps"]
+    pieces = [p for p in history.get("code", []) if p["from_step"] < step]
+    if not pieces:
+        sys.exit(f"{args.train}'s history records no training code (trained before pieces recorded it): "
+                 "train it again to ship it")
+    missing = [p["diff"] for p in pieces if p.get("diff") and not (args.train / p["diff"]).is_file()]
+    if missing:
+        sys.exit(f"{args.train} lacks {missing[0]}, the patch its training ran with")
     folders = [f.parent for f in data_files(settings)]
     summaries = [json.loads((f / "summary.json").read_text()) for f in folders]
     losses = [h for h in history["steps"] if h["step"] <= step]
@@ -112,8 +121,12 @@ def main() -> int:
         "last_loss": losses[-1]["loss"] if losses else None,
         "validation": [v for v in history["validation"] if v["step"] <= step],
         "adapter_gguf_sha256": file_digest(staged / "adapter.gguf"),
-        "code": code_version(),
+        "trained_by": pieces,
+        "shipped_by": code_version(),
     }
+    for piece in pieces:
+        if piece.get("diff"):
+            shutil.copyfile(args.train / piece["diff"], staged / piece["diff"])
     (staged / "training.json").write_text(json.dumps(record, indent=2) + "\n")
     if target.exists():
         shutil.rmtree(target)

@@ -16,7 +16,7 @@ from mapgpt_local.decoding.constraint import AnswerConstraint, render_regex
 from mapgpt_local.mapgpt.parse import parse_answer
 from mapgpt_local.navigator.expert import clauses_done, instruction_clauses, plain_text
 from mapgpt_local.navigator.make_data import read_rows
-from mapgpt_local.navigator.train import batch_rows, shared_prefix, Sample
+from mapgpt_local.navigator.samples import batch_rows, Sample, shared_prefix
 
 from conftest import require
 
@@ -371,7 +371,8 @@ def test_cached_prefix_loss_equals_the_full_forward(tiny):
     of each sample's own full forward pass."""
     import torch
 
-    from mapgpt_local.navigator.train import AnswerLoss, encode, load_rows
+    from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.samples import encode, load_rows
 
     model_dir, data = tiny
     model, engine = _load(model_dir)
@@ -390,7 +391,7 @@ def test_cached_prefix_loss_equals_the_full_forward(tiny):
 
 
 def test_decision_spans_are_the_chosen_place_and_the_action_letter():
-    from mapgpt_local.navigator.train import decision_spans, tokens_in
+    from mapgpt_local.navigator.samples import decision_spans, tokens_in
 
     text = ("Thought: Next: 'walk past the table'. So I turn left to Place 12: <table>.\nDistance: 3.0 m\n"
             "New Planning: turn left to Place 12, then 'stop'.\nAction: C")
@@ -411,7 +412,10 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     (grad sum_all + (W-1) grad sum_choice) / (T + (W-1) D), from the gradients at 1 and 3."""
     import torch
 
-    from mapgpt_local.navigator.train import AnswerLoss, attach_lora, encode, load_rows, settings_for, trainable
+    from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.adapter import attach_lora, trainable
+    from mapgpt_local.navigator.samples import encode, load_rows
+    from mapgpt_local.navigator.settings import settings_for
 
     model_dir, data = tiny
     model, engine = _load(model_dir)
@@ -474,6 +478,7 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
     assert (out / "loss.png").stat().st_size > 1000
     meta = json.loads((out / "adapter" / "training.json").read_text())
     assert meta["settings"]["steps"] == 12 and meta["code"]["version"]
+    assert [p["piece"] for p in meta["pieces_code"]] == [1] and meta["pieces_code"][0]["from_step"] == 0
     assert _train(model_dir, data, out, "--steps", "12", "--max-rows", "3") == 2  # other settings: refused
 
 
@@ -536,7 +541,8 @@ def test_training_continues_from_an_adapter_on_several_data_folders(tiny, tmp_pa
                "--steps", "1", "--quiet", "--threads", "1") == 0
     settings = json.loads((both / "settings.json").read_text())
     assert settings["data"] == [str((data / "train.jsonl").resolve())] * 2 and len(settings["data_sha256"]) == 2
-    from mapgpt_local.navigator.train import TrainSettings, load_rows, training_rows
+    from mapgpt_local.navigator.settings import TrainSettings
+    from mapgpt_local.navigator.samples import load_rows, training_rows
 
     one = load_rows(data / "train.jsonl", "map")
     rows = training_rows(TrainSettings(**{**settings, "data": tuple(settings["data"]),
@@ -637,7 +643,8 @@ def test_a_training_can_start_from_the_lora_gguf(tiny_lora, tmp_path):
     from transformers import AutoModelForCausalLM
 
     from mapgpt_local.errors import MapGPTError
-    from mapgpt_local.navigator.train import TrainSettings, attach_lora, initial_lora, load_initial_lora
+    from mapgpt_local.navigator.settings import TrainSettings
+    from mapgpt_local.navigator.adapter import attach_lora, initial_lora, load_initial_lora
 
     base, peft_model, lora = tiny_lora
     tokens = torch.tensor([[1, 300, 310, 320, 305, 340, 299, 350]])
@@ -718,13 +725,18 @@ def test_export_refuses_an_adapter_of_another_model(tmp_path, capsys):
     assert cli("export-lora", tmp_path, "--base", base, "--output", tmp_path / "x.gguf") == 2
 
 
-def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path):
+def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path, monkeypatch):
     """eval/ship_navigator.py on a finished training: the shipped GGUF is export-lora's
     f16 of the adapter, training.json says how it was made (the commands, steps, time,
-    losses) and both registry entries carry it; a registry without the entries stops
+    losses, and the code: here a checkout with changes, whose patch ships beside the
+    record) and both registry entries carry it; a registry without the entries stops
     it before the shipped folder is touched."""
     require("torch", "transformers", "peft", "gguf", extra="train")
+    from mapgpt_local import provenance
     from mapgpt_local.identity import file_digest
+
+    patch = "diff --git a/mapgpt_local/x.py b/mapgpt_local/x.py\n+changed = True\n"
+    monkeypatch.setattr(provenance, "code_changes", lambda root=None: patch)
 
     import tiny_gguf
 
@@ -757,6 +769,10 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path)
     assert record["last_loss"] == history["steps"][-1]["loss"] and record["first_loss"] == history["steps"][0]["loss"]
     assert record["train_seconds"] == round(sum(h["seconds"] for h in history["steps"]), 1)
     assert record["data"][0]["rows"] == json.loads((data / "summary.json").read_text())["rows"]
+    assert record["trained_by"] == history["code"] and record["trained_by"][0]["dirty"] is True
+    assert (shipped / record["trained_by"][0]["diff"]).read_text() == patch
+    assert (trained / "adapter" / record["trained_by"][0]["diff"]).read_text() == patch
+    assert "commit" in record["shipped_by"]
     registry = json.loads((models / "registry.json").read_text())["models"]
     assert [e["training"]["train_command"] for e in registry[:2]] == [record["train_command"]] * 2
     assert "training" not in registry[2]

@@ -13,7 +13,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
 
-from ..data import DataDir, load_episodes
+from ..data import load_episodes
+from ..rundir import read_config, run_data
 from ..errors import DataError
 from ..llm.base import OfferedOption
 from ..sim.graph import NavGraph
@@ -39,8 +40,8 @@ def run_choices(run_dir: Path) -> list[EpisodeChoices]:
     run_dir = Path(run_dir)
     if not (run_dir / "episodes").is_dir():
         return []
-    config = json.loads((run_dir / "config.json").read_text())
-    data = DataDir(Path(config["data_dir"]))
+    config = read_config(run_dir)
+    data = run_data(run_dir)
     goals = {e.id: e.goal for e in load_episodes(data, config["dataset"], config["split"])}
     out = []
     for line in (run_dir / "preds.jsonl").read_text().splitlines():

@@ -1,0 +1,102 @@
+"""The answer-token loss of a batch, with the prompt prefix the batch shares
+evaluated once without gradient.
+
+The loss is the answer tokens' cross-entropy only, and the output layer (most of a
+small model's weights: Gemma 3's 262k rows) is applied only at those positions.
+Of an answer's ~80 tokens only a few make the choice (the chosen place's number and
+the action letter; the rest mostly restate the instruction): ``decision_weight``
+scales their share of the loss."""
+
+from __future__ import annotations
+
+import copy
+import inspect
+from dataclasses import dataclass
+
+from .samples import Sample, shared_prefix
+
+@dataclass
+class BatchLoss:
+    """Summed cross-entropies of a batch: all answer tokens (``loss``/``tokens``, the
+    unweighted figure the loss curve shows), the choice's tokens, and how many rows'
+    action letters were the argmax at every one of their tokens (teacher-forced)."""
+
+    loss: float = 0.0
+    tokens: int = 0
+    decision_loss: float = 0.0
+    decision_tokens: int = 0
+    actions_right: int = 0
+    rows: int = 0
+
+
+class AnswerLoss:
+    """Cross-entropy of the answer tokens of a batch, with the shared prefix's cache
+    computed once without gradient."""
+
+    def __init__(self, model, precision: str = "float32", decision_weight: float = 1.0):
+        import torch
+
+        self.torch = torch
+        self.model = model
+        inner = model.get_base_model() if hasattr(model, "get_base_model") else model
+        self.decoder = inner.get_decoder()
+        self.head = inner.get_output_embeddings()
+        self.softcap = getattr(inner.config, "final_logit_softcapping", None)
+        self.precision = precision
+        self.decision_weight = decision_weight
+        # the cache keyword was renamed in transformers 5
+        self.cache_kwarg = "cache" if "cache" in inspect.signature(self.decoder.forward).parameters else "past_key_values"
+
+    def _autocast(self):
+        return self.torch.autocast("cpu", dtype=self.torch.bfloat16, enabled=self.precision == "bfloat16")
+
+    def _logits(self, hidden):
+        logits = self.head(hidden).float()
+        if self.softcap:
+            logits = self.torch.tanh(logits / self.softcap) * self.softcap
+        return logits
+
+    def _weights(self, sample: Sample):
+        w = self.torch.ones(len(sample.target))
+        if self.decision_weight != 1.0 and sample.decision:
+            w[list(sample.decision)] = self.decision_weight
+        return w
+
+    def batch(self, samples: list[Sample], *, backward: bool) -> BatchLoss:
+        """The batch's summed losses; with ``backward`` the gradients of the weighted
+        token-mean loss are accumulated into the model."""
+        torch = self.torch
+        total_weight = float(sum(self._weights(s).sum() for s in samples))
+        p = shared_prefix(samples)
+        prefix_cache = None
+        if p > 0:
+            with torch.no_grad(), self._autocast():
+                out = self.decoder(input_ids=torch.tensor([samples[0].prompt[:p]]), use_cache=True)
+                prefix_cache = out.get("cache") or out.get("past_key_values")
+        result = BatchLoss(rows=len(samples))
+        # the rows' tails run one at a time on purpose: as one right-padded batch they
+        # gave the same losses but took 20.3 s instead of 16.1 s a step of 8 rows on
+        # 2 CPU cores (eval/bench_train.py --variant no-map)
+        for s in samples:
+            full = list(s.prompt) + list(s.target)
+            ids = torch.tensor([full[p:-1]])
+            cache = copy.deepcopy(prefix_cache) if prefix_cache is not None else None
+            with torch.set_grad_enabled(backward), self._autocast():
+                hidden = self.decoder(input_ids=ids, use_cache=cache is not None,
+                                      **{self.cache_kwarg: cache}).last_hidden_state[0]
+                first = len(s.prompt) - 1 - p
+                logits = self._logits(hidden[first:])
+                target = torch.tensor(s.target)
+                per_token = torch.nn.functional.cross_entropy(logits, target, reduction="none")
+            if backward:
+                ((per_token * self._weights(s)).sum() / total_weight).backward()
+            per_token = per_token.detach()
+            result.loss += float(per_token.sum())
+            result.tokens += len(s.target)
+            if s.decision:
+                result.decision_loss += float(per_token[list(s.decision)].sum())
+                result.decision_tokens += len(s.decision)
+            if s.action:
+                picked = logits.detach()[list(s.action)].argmax(-1)
+                result.actions_right += bool((picked == target[list(s.action)]).all())
+        return result
