@@ -108,9 +108,14 @@ def load_backend(config: dict, threads: int):
 
     if config["backend"] != "llama-cpp" or config["temperature"] != 0:
         raise SystemExit("both runs must be greedy llama-cpp runs")
-    spec = ModelRegistry.load().resolve(config["model"] or config["model_path"], backend="llama-cpp")
+    from mapgpt_local.locations import local_path
+
+    # the recorded paths are portable: the registry name, else the files as this machine has them
+    spec = ModelRegistry.load().resolve(config.get("model_name") or config["model"]
+                                        or local_path(config["model_path"]), backend="llama-cpp")
+    lora = local_path(config["lora_path"]) if config.get("lora") else None
     return llama_cpp.load(spec, n_ctx=config["n_ctx"], threads=threads, seed=config["seed"],
-                          grammar_engine=config["grammar_engine"], lora=Path(config["lora"]) if config["lora"] else None,
+                          grammar_engine=config["grammar_engine"], lora=lora,
                           weight_layout=config.get("weight_layout", "plain"))
 
 
@@ -173,7 +178,8 @@ def main() -> int:
         f"- command: `{shlex.join(['python', 'eval/grammar_numerics.py'] + sys.argv[1:])}`",
         f"- code: {describe(code_version())}",
         f"- runs: `{args.with_run}` (grammar) and `{args.without_run}` (`--no-grammar`), model "
-        f"`{with_cfg['model'] or with_cfg['model_path']}`, LoRA `{with_cfg['lora']}`, temperature 0, "
+        f"`{with_cfg.get('model_name') or with_cfg['model'] or with_cfg['model_path']}`, LoRA `{with_cfg['lora_path']}`, "
+        "temperature 0, "
         f"`--forced-tokens {with_cfg['forced_tokens']}`",
         f"- date: {date.today().isoformat()}; decoding at {args.threads} thread(s)",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",

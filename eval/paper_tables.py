@@ -113,7 +113,7 @@ def main() -> int:
         if missing:
             sections += ["", f"Not run here (`--only`): {'; '.join(missing)}."]
         if config:
-            sections += ["", f"Model of the MapGPT rows: {config.get('model_path') or config.get('model') or 'default'} "
+            sections += ["", f"Model of the MapGPT rows: {config.get('model_name') or config.get('model_path') or config.get('model') or 'default'} "
                          f"(backend {config.get('backend')}).", ""]
     head = [
         "# The paper's Table 4 grid with a local model",

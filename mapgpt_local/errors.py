@@ -20,3 +20,13 @@ class ModelError(MapGPTError):
 class EpisodeError(MapGPTError):
     """One episode cannot be run to the end (its prompt does not fit the context after
     every shrink, the model failed on it): the runner records it and goes on."""
+
+
+def require(what: str, extra: str, *modules: str) -> None:
+    """Refuse in one line, naming the extra to install, when a module ``what`` needs
+    is missing (before any work starts, rather than a traceback halfway through)."""
+    import importlib.util
+
+    missing = [m for m in modules if importlib.util.find_spec(m) is None]
+    if missing:
+        raise MapGPTError(f"{what} needs {', '.join(missing)}, in the [{extra}] extra: pip install -e '.[{extra}]'")

@@ -1,4 +1,5 @@
-"""A run's identity: everything its results depend on, as ``config.json`` holds it."""
+"""A run's identity: everything its results depend on, as ``config.json`` holds it.
+Paths in it are portable (``locations``): the digests say what the files held."""
 
 from __future__ import annotations
 
@@ -7,11 +8,12 @@ import json
 from pathlib import Path
 
 from .data.datasets import DataDir
+from .locations import portable_path
 
 # Run options that cannot change a result; every other option of `run` is part of
 # the run's identity, so a new flag joins it without anyone remembering to add it.
 NOT_IDENTITY = frozenset({"command", "output", "quiet", "fail_fast", "api_key", "request_timeout", "retries",
-                          "parallel"})
+                          "parallel", "func"})
 
 
 def file_digest(path: Path) -> str:
@@ -35,14 +37,23 @@ def path_digest(path: Path) -> str:
     return file_digest(path)
 
 
-def _resolved_model(args) -> tuple[str | None, str | None]:
+def _resolved_model(args) -> tuple[Path | None, str | None]:
     """The model file (or folder) a run uses and a digest of its contents."""
     if args.agent != "mapgpt" or args.backend in ("rule", "scripted", "openai"):
         return None, None  # a server's model is named by --model and --base-url
     from .llm.registry import ModelRegistry
 
     path = ModelRegistry.load().resolve(args.model, backend=args.backend).locate()
-    return str(path.resolve()), path_digest(path)
+    return path, path_digest(path)
+
+
+def _registry_name(args, model: Path | None, lora: Path | None) -> str | None:
+    """The registry entry that is exactly what the run loads (model and adapter), if any."""
+    if model is None or args.mmproj:
+        return None
+    from .llm.registry import ModelRegistry
+
+    return ModelRegistry.load().name_of(args.backend, model, lora)
 
 
 def _resolved_lora(args) -> Path | None:
@@ -65,8 +76,11 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
     from .provenance import code_version
     from .resources import resource_dir
 
-    config = {k: (str(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items()) if k not in NOT_IDENTITY}
-    config.update(split=split, data_dir=str(data.root.resolve()), version=__version__, code=code_version())
+    config = {k: (portable_path(v) if isinstance(v, Path) else v) for k, v in sorted(vars(args).items())
+              if k not in NOT_IDENTITY}
+    if args.model and Path(args.model).exists():  # a model given by path rather than by registry name
+        config["model"] = portable_path(args.model)
+    config.update(split=split, data_dir=portable_path(data.root), version=__version__, code=code_version())
     config["data_files"] = {f"{d}/{d}_{s}.json": file_digest(data.root / d / f"{d}_{s}.json")
                             for d in ("R2R", "REVERIE") for s in split.split(",")
                             if (data.root / d / f"{d}_{s}.json").is_file()}
@@ -78,10 +92,12 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
         config["grammar_files"] = folder_digests(args.grammars or resource_dir("grammars"))
         captions = args.captions or data.root / "captions.json"
         config["captions_file"] = file_digest(captions) if Path(captions).is_file() else None
-        config["model_path"], config["model_digest"] = _resolved_model(args)
+        model, config["model_digest"] = _resolved_model(args)
+        config["model_path"] = portable_path(model)
         config["mmproj_digest"] = file_digest(args.mmproj) if args.mmproj else None
         lora = _resolved_lora(args)
-        config["lora_path"] = str(Path(lora).resolve()) if lora else None
+        config["lora_path"] = portable_path(lora)
+        config["model_name"] = _registry_name(args, model, lora)
         config["lora_digest"] = path_digest(lora) if lora else None
         config["script_digest"] = file_digest(args.script) if args.script else None
         if agent is not None:

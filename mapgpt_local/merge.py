@@ -12,10 +12,10 @@ import json
 import shutil
 from pathlib import Path
 
-from .data import DataDir
+from .locations import portable_path
 from .errors import MapGPTError
-from .rundir import (CONFIG, FAILURES, METRICS, PREDS, PROVENANCE_KEYS, RunDir, atomic_write_json, atomic_write_text,
-                     dump_json, episode_log_path, read_config, read_jsonl_rows)
+from .rundir import (CONFIG, FAILURES, LOCAL, METRICS, PREDS, PROVENANCE_KEYS, RunDir, atomic_write_json, atomic_write_text,
+                     dump_json, episode_log_path, read_config, read_jsonl_rows, run_data)
 
 SHARD_KEY = "shard"
 
@@ -44,7 +44,7 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
     if len(counts) > 1:
         raise MapGPTError(f"the directories split the run into different numbers of shards ({sorted(counts)})")
 
-    data = DataDir(base["data_dir"])
+    data = run_data(run_dirs[0])
     episodes = select_episodes(data, base["dataset"], base["split"], sample=base.get("sample"),
                                per_scene=base.get("per_scene"), seed=base.get("seed", 0), limit=base.get("limit"),
                                scans=base.get("scans"))
@@ -69,8 +69,9 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
     with out.lock():
         if out.file(PREDS).exists():
             raise MapGPTError(f"{output} already holds a run; merge into a new directory")
-        merged_config = {**base, "merged_from": [str(Path(d).resolve()) for d in run_dirs]}
+        merged_config = {**base, "merged_from": [_part(Path(d), c) for d, c in zip(run_dirs, configs)]}
         atomic_write_json(out.file(CONFIG), merged_config, indent=2, sort_keys=True)
+        atomic_write_json(out.file(LOCAL), {"data_dir": str(data.root.resolve())})
         ordered = [rows[ep.id] for ep in episodes if ep.id in rows]
         atomic_write_text(out.file(PREDS), "".join(dump_json(r) + "\n" for r in ordered))
         for row in ordered:
@@ -89,6 +90,13 @@ def merge_runs(run_dirs: list[Path], output: Path) -> dict:
             present = sorted(s[0] for s in shards if s)
             extra["shards"] = {"of": k, "present": present, "missing": [i for i in range(1, k + 1) if i not in present]}
         return write_outputs(out, episodes, rows, extra)
+
+
+def _part(run_dir: Path, config: dict) -> dict:
+    """What a merged run records of one of its parts (provenance, never compared)."""
+    shard = config.get(SHARD_KEY)
+    return {"path": portable_path(run_dir), "shard": f"{shard[0]}/{shard[1]}" if shard else None,
+            "episodes": len(read_jsonl_rows(run_dir / PREDS)[0])}
 
 
 def _wall(run_dir: Path) -> float:

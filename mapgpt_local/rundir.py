@@ -29,6 +29,9 @@ EPISODES = "episodes"
 SUBMISSION = "submission.json"
 METRICS = "metrics.json"
 CONFIG = "config.json"
+# where this machine had the run's data: a hint for the commands that read the run
+# back, never part of its identity (which is portable) and not worth committing
+LOCAL = "local.json"
 LOCK = ".lock"
 
 
@@ -85,6 +88,28 @@ PROVENANCE_KEYS = frozenset({"code", "merged_from"})
 # Only identities written by `run` (they all name their backend) get them.
 LEGACY_SETTINGS = {"weight_layout": "repacked", "forced_tokens": "batch"}
 
+# Keys an identity holds paths in. Older identities held absolute paths: they read
+# back in the portable form (``locations.portable_path``) that identities now hold.
+PATH_KEYS = ("data_dir", "model", "model_path", "lora", "lora_path", "captions", "image_root", "prompts",
+             "grammars", "script", "mmproj")
+
+# Keys derived from others (the registry name of the model the digest identifies):
+# compared only where the older identity has them.
+DERIVED_KEYS = frozenset({"model_name"})
+
+
+def portable_config(config: dict) -> dict:
+    from .locations import portable_path
+
+    out = dict(config)
+    for key in PATH_KEYS:
+        if isinstance(out.get(key), str) and Path(out[key]).is_absolute():
+            out[key] = portable_path(out[key])
+    if isinstance(out.get("merged_from"), list):  # older merges listed the parts' paths
+        out["merged_from"] = [{"path": portable_path(p), "shard": None, "episodes": None} if isinstance(p, str) else p
+                              for p in out["merged_from"]]
+    return out
+
 
 def read_config(run_dir: Path, *, required: bool = True) -> dict:
     """A run directory's ``config.json`` (its identity); ``{}`` when absent and not
@@ -100,7 +125,7 @@ def read_config(run_dir: Path, *, required: bool = True) -> dict:
         raise RunDirError(f"{path} is unreadable ({exc}); it identifies the run") from None
     if not isinstance(config, dict):
         raise RunDirError(f"{path} is not a JSON object")
-    return {**LEGACY_SETTINGS, **config} if "backend" in config else config
+    return portable_config({**LEGACY_SETTINGS, **config} if "backend" in config else config)
 
 
 def has_episodes(run_dir: Path) -> bool:
@@ -195,7 +220,7 @@ class RunDir:
             old = read_config(self.path)
         except RunDirError as exc:
             raise RunDirError(f"{exc}, so this directory cannot be resumed: use a new --output") from None
-        keys = sorted((set(old) | set(config)) - PROVENANCE_KEYS)
+        keys = sorted((set(old) | set(config)) - PROVENANCE_KEYS - (DERIVED_KEYS - set(old)))
         diff = [k for k in keys if old.get(k) != config.get(k)]
         if diff:
             shown = "; ".join(f"{k}: {_short(old.get(k))} -> {_short(config.get(k))}" for k in diff)
@@ -248,3 +273,15 @@ class RunDir:
 def _short(value, limit: int = 60) -> str:
     text = repr(value)
     return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def run_data(run_dir: Path, given: Path | None = None):
+    """The ``DataDir`` a run was made on (``locations.recorded_data_dir``)."""
+    from .locations import recorded_data_dir
+
+    config = read_config(run_dir)
+    try:
+        seen_at = json.loads((Path(run_dir) / LOCAL).read_text()).get("data_dir")
+    except (OSError, ValueError, AttributeError):
+        seen_at = None
+    return recorded_data_dir(config, given, seen_at)

@@ -18,7 +18,7 @@ from .data.episodes import Episode
 from .errors import DataError, EpisodeError, ModelError
 from .mapgpt.record import NOT_ASKED, EpisodeRecord
 from .metrics import aggregate, score_episode
-from .rundir import FAILURES, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json
+from .rundir import FAILURES, LOCAL, METRICS, PREDS, SUBMISSION, RunDir, atomic_write_json
 from .provenance import code_version
 from .sim.env import NavEnv
 
@@ -136,6 +136,7 @@ def run(
     check_reachable(data, episodes)
     with rundir.lock():
         note = rundir.check_identity(config)
+        atomic_write_json(rundir.file(LOCAL), {"data_dir": str(data.root.resolve())})
         if note:
             print(note, file=sys.stderr)
         rows = rundir.finished()

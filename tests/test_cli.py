@@ -160,3 +160,14 @@ def test_a_failing_episode_keeps_the_finished_ones(tmp_path, capsys):
     assert run_cli("run", "--backend", "scripted", "--script", script, "--limit", "2", "--output", out, "--quiet") == 2
     assert "no answers for episode '1_1'" in capsys.readouterr().err
     assert [r["instr_id"] for r in read_rows(out)] == ["1_0"]
+
+
+def test_export_lora_without_its_extra_is_one_line_naming_it(tmp_path, capsys, monkeypatch):
+    import importlib.util
+
+    find = importlib.util.find_spec
+    monkeypatch.setattr(importlib.util, "find_spec", lambda name, *a: None if name == "gguf" else find(name, *a))
+    assert run_cli("export-lora", tmp_path, "--output", tmp_path / "x.gguf") == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "export-lora needs gguf" in err[0] and "pip install -e '.[train]'" in err[0]
+    assert not (tmp_path / "x.gguf").exists()

@@ -95,7 +95,9 @@ def test_a_merged_run_resumes_as_the_single_run_it_stands_for(tmp_path, capsys):
     # the same command without --shard finishes the episodes the parts lacked
     assert run_cli(*base, "--output", merged, "--quiet") == 0
     assert (merged / "submission.json").read_text() == (whole / "submission.json").read_text()
-    assert json.loads((merged / "config.json").read_text())["merged_from"] == [str(part.resolve())]
+    # provenance that reads the same on any machine: the part lies outside the repository
+    parts = json.loads((merged / "config.json").read_text())["merged_from"]
+    assert [(p["path"], p["shard"]) for p in parts] == [("<outside the repository>/s1", "1/3")] and parts[0]["episodes"] > 0
     capsys.readouterr()
     # but not with other settings
     assert run_cli(*base, "--seed", "3", "--output", merged, "--quiet") == 2

@@ -141,6 +141,18 @@ class ModelRegistry:
                              f"its base model, e.g. {self.bases.get(backend, 'a GGUF path')!r}")
         return spec
 
+    def name_of(self, backend: str, model: Path, lora: Path | None) -> str | None:
+        """The registry entry that runs exactly ``model`` with ``lora`` (or with no
+        adapter) on ``backend``, or None: a run names its model by it."""
+        def same(a: Path | None, b: Path | None) -> bool:
+            return (a is None) == (b is None) and (a is None or Path(a).resolve() == Path(b).resolve())
+
+        for spec in self.models.values():
+            if spec.backend == backend and not spec.mmproj() and spec.available()[0] \
+                    and same(spec.locate(), model) and same(spec.lora_path(), lora):
+                return spec.name
+        return None
+
     def describe(self) -> list[str]:
         lines = [f"registry: {self.source}"]
         for spec in self.models.values():
