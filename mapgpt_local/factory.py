@@ -11,8 +11,23 @@ from .data.datasets import DataDir
 from .errors import MapGPTError
 
 
+# options that only an in-process model can use, and the words a refusal gives
+_MODEL_OPTIONS = {"lora": "--lora", "mmproj": "--mmproj", "action_scores": "--action-scores",
+                  "chat_format": "--chat-format", "model": "--model"}
+
+
+def refuse_model_options(args) -> None:
+    """A policy backend (rule, scripted) has no model: an option that cannot apply
+    to it is refused rather than ignored."""
+    given = [flag for key, flag in _MODEL_OPTIONS.items() if getattr(args, key, None)]
+    if given:
+        raise MapGPTError(f"{', '.join(given)} cannot apply to --backend {args.backend}, which runs no model")
+
+
 def build_backend(args):
     name = args.backend
+    if name in ("scripted", "rule"):
+        refuse_model_options(args)
     if name == "scripted":
         from .llm.simple import ScriptedBackend
 

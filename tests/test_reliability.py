@@ -106,19 +106,32 @@ def test_a_killed_holder_leaves_no_stale_lock(tmp_path):
         pass
 
 
-@pytest.mark.parametrize("changed", [["--n-ctx", "2048"], ["--chat-format", "llava-1-5"], ["--action-scores"],
-                                     ["--mmproj", "PROJECTOR"], ["--max-images", "3"], ["--thought-chars", "50"]])
+@pytest.mark.parametrize("changed", [["--n-ctx", "2048"], ["--stop-after", "2"], ["--options-layout", "lines"],
+                                     ["--temperature", "0.5"], ["--max-images", "3"], ["--thought-chars", "50"]])
 def test_a_resume_refuses_any_changed_setting(tmp_path, capsys, changed):
     out = tmp_path / "run"
     base = ["run", "--backend", "rule", "--limit", "1", "--output", out, "--quiet"]
     assert run_cli(*base) == 0
     capsys.readouterr()
-    if "PROJECTOR" in changed:
-        (tmp_path / "p.gguf").write_bytes(b"GGUF")
-        changed = [changed[0], tmp_path / "p.gguf"]
     assert run_cli(*base, *changed) == 2
     key = changed[0].lstrip("-").replace("-", "_")
     one_line_error(capsys, "other settings", key)
+
+
+@pytest.mark.parametrize("backend", [["--backend", "rule"], ["--backend", "scripted", "--script", "SCRIPT"]])
+@pytest.mark.parametrize("option", [["--lora", "FILE"], ["--mmproj", "FILE"], ["--chat-format", "llava-1-5"],
+                                    ["--action-scores"], ["--model", "gemma3-270m"]])
+def test_a_model_option_a_policy_backend_cannot_use_is_refused(tmp_path, capsys, backend, option):
+    """rule and scripted run no model: an adapter, projector, template, option scores
+    or model given to them would be silently ignored, so each is refused in one line."""
+    (tmp_path / "f.gguf").write_bytes(b"GGUF")
+    (tmp_path / "s.json").write_text('["Thought: x\\nDistance: 1\\nNew Planning: y\\nAction: A"]')
+    args = [str(tmp_path / "f.gguf") if a == "FILE" else str(tmp_path / "s.json") if a == "SCRIPT" else a
+            for a in [*backend, *option]]
+    out = tmp_path / "run"
+    assert run_cli("run", *args, "--limit", "1", "--output", out, "--quiet") == 2
+    one_line_error(capsys, option[0], "cannot apply", backend[1])
+    assert not (out / PREDS).exists()
 
 
 def test_a_resume_refuses_edited_prompt_and_grammar_files(tmp_path, capsys):
