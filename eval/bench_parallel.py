@@ -6,9 +6,9 @@
 For each level it prints episodes per hour, seconds per step, generated tokens per
 second over the run's wall time, and the floor: the run's uncached prompt tokens
 plus its generated tokens, over the prompt-evaluation rate measured in the same
-run (llama.cpp in-process), as seconds per step, and the mean number of sequences
-per generation batch of the one llama.cpp context and the share of the wall time
-spent inside ``llama_decode``. It reports whether every level
+run (llama.cpp in-process), as seconds per step, and the share of the wall time
+spent inside ``llama_decode`` (each holds one sequence's tokens: episodes in
+flight take turns at the one context). It reports whether every level
 gave the same answers as the sequential run (and in how many episodes not), and
 ends with one JSON line per level. Further flags go to ``mapgpt-local run``, for
 example ``--backend openai --base-url http://127.0.0.1:8080/v1`` for a server.
@@ -58,12 +58,6 @@ def llama_context(agent):
     return getattr(getattr(getattr(agent, "backend", None), "sequence", None), "context", None)
 
 
-def mean_batch(agent) -> float | None:
-    """Sequences per generation batch of the in-process llama.cpp context."""
-    context = llama_context(agent)
-    return round(context.batched / context.batches, 2) if getattr(context, "batches", 0) else None
-
-
 def decode_seconds(agent) -> float | None:
     return getattr(llama_context(agent), "decode_seconds", None)
 
@@ -105,7 +99,6 @@ def main() -> int:
             "floor_seconds_per_step": round((uncached + generated) / rate / steps, 3) if rate else None,
             "prompt_tps": round(rate, 1) if rate else None,
             "cached_prompt_share": round(metrics["cached_prompt_share"], 3),
-            "mean_generation_batch": mean_batch(agents[0]),
             "decode_share": (round((decode_seconds(agents[0]) - decoded_before) / wall, 3)
                              if decoded_before is not None else None),
             "same_answers_as_sequential": got == reference,

@@ -307,17 +307,18 @@ def test_a_broken_chat_template_names_the_model(backend):
             metadata["tokenizer.chat_template"] = saved
 
 
-def test_sequences_in_one_context_answer_as_one_sequence_alone(demo):
+@pytest.mark.parametrize("model", ["gemma3-270m", "gemma3-270m-nav"])
+def test_sequences_in_one_context_answer_as_one_sequence_alone(demo, model):
     """Three episodes' requests on three sequences of one context, from three threads
-    at once (their tokens evaluated in shared batches), answer byte for byte as the
-    same requests one after another on a context of one sequence."""
+    at once, answer byte for byte as the same requests one after another on a
+    context of one sequence: the base model, and the default one with its LoRA."""
     import threading
 
     from mapgpt_local.llm import llama_cpp
     from mapgpt_local.llm.registry import ModelRegistry
 
     _require("llama_cpp")
-    spec = ModelRegistry.load().resolve("gemma3-270m", "llama-cpp")
+    spec = ModelRegistry.load().resolve(model, "llama-cpp")
     requests = [short(r, temperature=0.7 * (i % 2), seed=i) for i, r in enumerate(varied_requests(demo, 9))]
     alone = llama_cpp.load(spec, n_ctx=2048, action_scores=True)
     expected = [alone.complete(r) for r in requests]
@@ -336,7 +337,6 @@ def test_sequences_in_one_context_answer_as_one_sequence_alone(demo):
         t.join()
     assert [got[i].text for i in range(len(requests))] == [c.text for c in expected]
     assert [got[i].option_scores for i in range(len(requests))] == [c.option_scores for c in expected]
-    assert first.sequence.context.largest_batch > 1  # tokens of several sequences did share a batch
     # a sequence that starts a new prompt takes the task description from another's cache
     assert any(got[i].cached_tokens > 0 for i in range(3, len(requests)))
 

@@ -67,12 +67,18 @@ def test_parallel_with_an_ordered_script_is_refused(tmp_path, capsys):
 
 
 @pytest.mark.llama
-def test_parallel_llama_cpp_answers_as_sequential(tmp_path):
+@pytest.mark.parametrize("model", [[], ["--model", "gemma3-270m"]], ids=["default-navigator", "base"])
+def test_parallel_llama_cpp_answers_as_sequential(tmp_path, model):
+    """The main job's own model (the base with the shipped LoRA) and the base alone:
+    with 3 and with 8 episodes in flight (8 sequences generating at once is where
+    llama.cpp's K-quant kernels change) every answer is the one-at-a-time answer."""
     require("llama_cpp", extra="llama")
-    args = ["run", "--model", "gemma3-270m", "--limit", "3", "--quiet", "--thought-chars", "80", "--planning-chars", "40"]
+    args = ["run", *model, "--limit", "8", "--max-actions", "2", "--quiet", "--thought-chars", "120",
+            "--planning-chars", "40"]
     assert run_cli(*args, "--output", tmp_path / "seq") == 0
-    assert run_cli(*args, "--parallel", "3", "--output", tmp_path / "par") == 0
-    same_results(tmp_path / "seq", tmp_path / "par")
+    for level in ("3", "8"):
+        assert run_cli(*args, "--parallel", level, "--output", tmp_path / f"par{level}") == 0
+        same_results(tmp_path / "seq", tmp_path / f"par{level}")
 
 
 def test_parallel_with_repacked_weights_is_refused(tmp_path, capsys):

@@ -1,9 +1,13 @@
 """One llama.cpp context holding one sequence per episode in flight.
 
-Each decoding step evaluates the next token of every waiting sequence in one
-``llama_decode``; prompts are evaluated in aligned chunks of one sequence each
-(``llm.prefill``). With the plain weight layout (``capi.Weights``) a sequence's
-logits do not depend on the others in its batch (tests/test_parallel.py).
+Every ``llama_decode`` holds the tokens of one sequence only: a prompt chunk, a
+forced token or a generated one, exactly the batches a run of one episode at a
+time evaluates. Several sequences' next tokens in one decode are not exact: with a
+LoRA adapter even two of them give some sequence other logits than alone (by up
+to about 2), and from 8 rows on llama.cpp's K-quant products take other kernels,
+adapter or not (``eval/bench_batch_cost.py`` measures both), so an episode's
+answers would depend on what else was in flight. What that exactness costs in
+speed is in ``docs/design.md``.
 """
 
 from __future__ import annotations
@@ -19,24 +23,21 @@ import numpy as np
 from ...errors import ModelError
 from .capi import Weights, quiet_stderr, set_lora
 
+
 class SequenceContext:
     """One llama.cpp context with ``n_seq`` sequences of ``n_ctx`` positions each
     (one KV stream each, so a sequence's cells are laid out as in a context of its
-    own). Threads drive one sequence each; ``Sequence.step`` from several threads
-    is gathered into one batch: a caller waits until every sequence that is
-    generating has its token in, or ``gather_seconds`` pass, and the last one in
-    evaluates the batch for all.
+    own). Threads drive one sequence each and take turns at the context: each
+    evaluation is of one sequence's tokens.
     """
 
-    def __init__(self, weights: Weights, n_seq: int, n_ctx: int, threads: int, n_batch: int = 64,
-                 gather_seconds: float = 0.005, lora=None):
+    def __init__(self, weights: Weights, n_seq: int, n_ctx: int, threads: int, n_batch: int = 64, lora=None):
         import llama_cpp
 
-        self.weights, self.n_seq, self.n_ctx, self.gather_seconds = weights, n_seq, n_ctx, gather_seconds
+        self.weights, self.n_seq, self.n_ctx = weights, n_seq, n_ctx
         params = llama_cpp.llama_context_default_params()
-        # a batch is a prompt chunk or one token a sequence; its size bounds the
-        # compute buffer (n_batch rows of logits over the vocabulary)
-        n_batch = max(n_batch, n_seq)
+        # a batch is a prompt chunk or a sequence's next token(s); its size bounds
+        # the compute buffer (n_batch rows of logits over the vocabulary)
         params.n_ctx, params.n_batch, params.n_ubatch = n_ctx * n_seq, n_batch, n_batch
         params.n_seq_max, params.kv_unified = n_seq, False
         params.n_threads = params.n_threads_batch = threads
@@ -53,14 +54,8 @@ class SequenceContext:
         weakref.finalize(self, _free_context, self.ctx, self._batch)
         self._cond = threading.Condition()
         self._busy = False
-        self._generating = 0
-        self._pending: dict[int, tuple[int, int]] = {}
-        self._results: dict[int, object] = {}
         self.sequences = [Sequence(self, i) for i in range(n_seq)]
-        # for the benchmark: generation batches so far, the sequences they held, the
-        # largest; and the seconds spent inside llama_decode
-        self.batches = self.batched = self.largest_batch = 0
-        self.decode_seconds = 0.0
+        self.decode_seconds = 0.0  # inside llama_decode, for the benchmark
 
     # -- exclusive use of the context ---------------------------------------
     @contextlib.contextmanager
@@ -76,68 +71,23 @@ class SequenceContext:
                 self._busy = False
                 self._cond.notify_all()
 
-    def decode(self, items: list[tuple[int, list[int], int]]) -> list[np.ndarray]:
-        """Evaluate ``tokens`` of each ``(seq, tokens, first position)``; the logits
-        after each item's last token. The caller holds the context."""
+    def decode(self, seq: int, tokens: list[int], start: int) -> np.ndarray:
+        """Evaluate ``tokens`` of sequence ``seq`` from position ``start``; the logits
+        after the last of them. The caller holds the context."""
         import llama_cpp
 
         batch = self._batch
-        n = 0
-        for seq, tokens, start in items:
-            for i, token in enumerate(tokens):
-                batch.token[n], batch.pos[n], batch.n_seq_id[n] = token, start + i, 1
-                batch.seq_id[n][0], batch.logits[n] = seq, i == len(tokens) - 1
-                n += 1
-        batch.n_tokens = n
+        for i, token in enumerate(tokens):
+            batch.token[i], batch.pos[i], batch.n_seq_id[i] = token, start + i, 1
+            batch.seq_id[i][0], batch.logits[i] = seq, i == len(tokens) - 1
+        batch.n_tokens = len(tokens)
         started = time.perf_counter()
         status = llama_cpp.llama_decode(self.ctx, batch)
         self.decode_seconds += time.perf_counter() - started
         if status != 0:
-            raise ModelError(f"llama.cpp could not evaluate a batch of {n} tokens (llama_decode: {status})")
-        out, row = [], -1
-        for _, tokens, _ in items:
-            row += len(tokens)
-            ptr = llama_cpp.llama_get_logits_ith(self.ctx, row)
-            out.append(np.ctypeslib.as_array(ptr, shape=(self.weights.n_vocab,)).copy())
-        return out
-
-    # -- batched generation ----------------------------------------------------
-    def step(self, seq: int, token: int, position: int) -> np.ndarray:
-        with self._cond:
-            self._pending[seq] = (token, position)
-            arrived = time.perf_counter()
-            while seq not in self._results:
-                full = len(self._pending) >= self._generating
-                late = time.perf_counter() - arrived >= self.gather_seconds
-                if not self._busy and self._pending and (full or late):
-                    batch, self._pending = self._pending, {}
-                    self._busy = True
-                    self._cond.release()
-                    try:
-                        logits = self.decode([(s, [t], p) for s, (t, p) in batch.items()])
-                        results = dict(zip(batch, logits))
-                    except Exception as exc:  # every caller of this batch gets the error
-                        results = {s: exc for s in batch}
-                    finally:
-                        self._cond.acquire()
-                        self._busy = False
-                    self.batches += 1
-                    self.batched += len(batch)
-                    self.largest_batch = max(self.largest_batch, len(batch))
-                    self._results.update(results)
-                    self._cond.notify_all()
-                else:
-                    self._cond.wait(timeout=self.gather_seconds)
-            result = self._results.pop(seq)
-        if isinstance(result, Exception):
-            raise result
-        return result
-
-    def generation(self, delta: int) -> None:
-        """A sequence starts (+1) or ends (-1) generating: a batch waits for those generating."""
-        with self._cond:
-            self._generating += delta
-            self._cond.notify_all()
+            raise ModelError(f"llama.cpp could not evaluate a batch of {len(tokens)} tokens (llama_decode: {status})")
+        ptr = llama_cpp.llama_get_logits_ith(self.ctx, len(tokens) - 1)
+        return np.ctypeslib.as_array(ptr, shape=(self.weights.n_vocab,)).copy()
 
 
 def _free_context(ctx, batch) -> None:
@@ -205,27 +155,22 @@ class Sequence:
         size = self.context.n_batch
         for a in range(0, len(tokens), size):
             with self.context.exclusive():
-                self._logits = self.context.decode([(self.id, tokens[a:a + size], len(self.held))])[0]
+                self._logits = self.context.decode(self.id, tokens[a:a + size], len(self.held))
                 self.held.extend(tokens[a:a + size])
 
     def step(self, token: int) -> None:
-        """Evaluate one generated token, batched with the other generating sequences."""
+        """Evaluate one generated token (alone in its batch, as one episode at a time does)."""
         if len(self.held) + 1 > self.context.n_ctx:
             raise ModelError(f"the answer does not fit the context of {self.context.n_ctx}")
-        self._logits = self.context.step(self.id, token, len(self.held))
+        with self.context.exclusive():
+            self._logits = self.context.decode(self.id, [token], len(self.held))
         self.held.append(token)
 
     def logits(self) -> np.ndarray:
         return self._logits  # a fresh array from each evaluation, the caller's to change
 
-    @contextlib.contextmanager
     def generating(self):
-        """While the answer is generated: the batch waits for this sequence's tokens."""
-        self.context.generation(+1)
-        try:
-            yield
-        finally:
-            self.context.generation(-1)
+        return contextlib.nullcontext()  # nothing waits on a sequence's tokens
 
     def savepoint(self) -> None:
         pass  # keep() cuts a llama.cpp cache back anywhere
