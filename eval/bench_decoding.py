@@ -58,12 +58,13 @@ def reset_cache(backend) -> None:
 
 
 def compile_seconds(backend, requests) -> float:
-    """Mean seconds to compile each distinct constraint once (kept for the rest of a
-    run, so the generation figures below are measured with it compiled)."""
+    """Mean seconds to build each distinct constraint's token matcher once (llguidance
+    computes its masks lazily; outlines-core builds its index here, then keeps it for
+    the rest of a run, so the generation figures below are measured with it built)."""
     distinct = {r.constraint: r for r in requests}
     started = time.perf_counter()
     for constraint in distinct:
-        backend.compile_constraint(constraint)
+        backend.engine.matcher(constraint)
     return (time.perf_counter() - started) / len(distinct)
 
 
@@ -92,7 +93,7 @@ def bench(backend, label: str, args, data) -> dict:
     result["unconstrained_tps"] = generation_tps(backend, free)
     result["constrained_tps"] = generation_tps(backend, bounded)
     if backend.name == "llama-cpp":
-        gbnf = dataclasses.replace(backend, grammar_engine="gbnf")
+        gbnf = dataclasses.replace(backend, engine=dataclasses.replace(backend.engine, grammar_engine="gbnf"))
         result["constrained_gbnf_tps"] = generation_tps(gbnf, bounded[: max(2, len(bounded) // 2)])
     result["constrained_ratio"] = result["constrained_tps"] / result["unconstrained_tps"] if result["unconstrained_tps"] else 0.0
     result.update(agent_figures(backend, data, args.episodes, args.thought_chars, args.planning_chars))

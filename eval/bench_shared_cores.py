@@ -1,6 +1,6 @@
 """Seconds per step of the main job when other processes share the cores.
 
-    python eval/bench_shared_cores.py [--limit 1] [--hogs 2]
+    python eval/bench_shared_cores.py [--limit 1] [--hogs 2] [-- RUN FLAGS]
 
 Runs the first ``--limit`` demo episodes (``--options-layout lines``, short answers)
 alone, then beside ``--hogs`` busy processes with the default threads and with
@@ -31,14 +31,16 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--limit", type=int, default=1)
     parser.add_argument("--hogs", type=int, default=2)
+    parser.add_argument("extra", nargs="*", help="further run flags after --, e.g. -- --max-actions 2")
     args = parser.parse_args()
     figures = {}
     with tempfile.TemporaryDirectory() as tmp:
-        figures["alone"] = seconds_per_step(Path(tmp) / "alone", [], args.limit)
+        figures["alone"] = seconds_per_step(Path(tmp) / "alone", args.extra, args.limit)
         hogs = [subprocess.Popen([sys.executable, "-c", HOG]) for _ in range(args.hogs)]
         try:
-            figures["shared, default threads"] = seconds_per_step(Path(tmp) / "shared", [], args.limit)
-            figures["shared, --threads 1"] = seconds_per_step(Path(tmp) / "one", ["--threads", "1"], args.limit)
+            figures["shared, default threads"] = seconds_per_step(Path(tmp) / "shared", args.extra, args.limit)
+            figures["shared, --threads 1"] = seconds_per_step(Path(tmp) / "one", [*args.extra, "--threads", "1"],
+                                                             args.limit)
         finally:
             for hog in hogs:
                 hog.kill()

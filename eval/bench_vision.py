@@ -70,7 +70,7 @@ def main() -> int:
                   "cached_prompt_share": sum(c.cached_tokens for c in prompts) / sum(c.tokens_in for c in prompts)}
         result["unconstrained_tps"], result["unconstrained_ms"] = generation_rate(backend, free)
         for engine in ("llguidance", "gbnf"):
-            tps, ms = generation_rate(dataclasses.replace(backend, grammar_engine=engine), requests)
+            tps, ms = generation_rate(dataclasses.replace(backend, engine=dataclasses.replace(backend.engine, grammar_engine=engine)), requests)
             result[f"{engine}_tps"], result[f"{engine}_ms"] = tps, ms
         for engine in ("llguidance", "gbnf"):
             result[f"{engine}_overhead_ms"] = result[f"{engine}_ms"] - result["unconstrained_ms"]

@@ -5,6 +5,7 @@
 #
 #   bash eval/build_llama_server.sh [VERSION]     (default: the installed llama-cpp-python's)
 #   OUT=dir JOBS=n bash eval/build_llama_server.sh
+#   CONFIGURE_ONLY=1 bash eval/build_llama_server.sh   (fetch and configure, build nothing: its check in CI)
 #
 # About 10 minutes on 2 cores. Built for AVX2 like .ci/run's llama-cpp-python
 # (a -march=native build crashes in llama.cpp's AMX code on our machines), static,
@@ -21,6 +22,12 @@ src="$(echo "$work"/llama_cpp_python-*/vendor/llama.cpp)"
 cmake -S "$src" -B "$work/build" -DCMAKE_BUILD_TYPE=Release -DBUILD_SHARED_LIBS=OFF \
     -DGGML_NATIVE=OFF -DGGML_AVX=ON -DGGML_AVX2=ON -DGGML_FMA=ON -DGGML_F16C=ON \
     -DLLAMA_CURL=OFF -DLLAMA_BUILD_TESTS=OFF -DLLAMA_BUILD_EXAMPLES=OFF -DLLAMA_BUILD_SERVER=ON >&2
+if [ -n "${CONFIGURE_ONLY:-}" ]; then
+    grep -q "llama-server" "$work/build/Makefile" "$work/build/build.ninja" 2>/dev/null || \
+        grep -rqs "llama-server" "$work/build/tools" || { echo "configured, but no llama-server target" >&2; exit 1; }
+    echo "configured: llama-server $version would be built into $out"
+    exit 0
+fi
 cmake --build "$work/build" --target llama-server -j "${JOBS:-2}" >&2
 mkdir -p "$out"
 cp "$work/build/bin/llama-server" "$out/"

@@ -29,6 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
+from mapgpt_local.locations import portable_path  # noqa: E402
 
 
 def settings(temperatures: list[float]) -> list[tuple[str, list[str]]]:
@@ -56,9 +57,11 @@ def entropy_bits(run_dir: Path) -> float | None:
 def rows_code(run_dir: Path) -> str:
     """The code that made a run's finished episodes (each row records its own)."""
     from mapgpt_local.report import code_of
+    from mapgpt_local.runlog import EpisodeRow
 
     config = json.loads((run_dir / "config.json").read_text())
-    rows = [json.loads(line) for line in (run_dir / "preds.jsonl").read_text().splitlines() if line.strip()]
+    preds = run_dir / "preds.jsonl"
+    rows = [EpisodeRow.from_json(json.loads(line), str(preds)) for line in preds.read_text().splitlines() if line.strip()]
     return code_of(rows, config)
 
 
@@ -93,17 +96,17 @@ def main() -> int:
         rows.append({"setting": name, "n": m["n"], "parse_failure_rate": m["parse_failure_rate"], "sr": m["sr"],
                      "spl": m["spl"], "tokens_in_per_step": m["tokens_in_per_step"],
                      "tokens_out_per_step": m["tokens_out_per_step"], "seconds_per_step": m["seconds_per_step"],
-                     "entropy_bits": entropy_bits(run_dir), "code": rows_code(run_dir), "run_dir": str(run_dir.relative_to(ROOT))
-                     if run_dir.is_relative_to(ROOT) else str(run_dir)})
+                     "entropy_bits": entropy_bits(run_dir), "code": rows_code(run_dir),
+                     "run_dir": portable_path(run_dir)})
         print(json.dumps(rows[-1]), flush=True)
-    config = json.loads((Path(rows[0]["run_dir"]) if Path(rows[0]["run_dir"]).is_absolute()
-                         else ROOT / rows[0]["run_dir"]).joinpath("config.json").read_text())
+    first_run = args.runs_dir / settings(temperatures)[0][0].replace(", ", "_").replace(" ", "-").replace("=", "")
+    config = json.loads((first_run / "config.json").read_text())
     lines = [
         "# Constrained-decoding study",
         "",
         f"- command: `python eval/constraint_study.py {shlex.join(sys.argv[1:])}` "
         f"(each setting: `mapgpt-local {shlex.join(base)} <setting flags>`)",
-        f"- model: {config.get('model_path') or config.get('model') or 'default'} (backend {config.get('backend')})",
+        f"- model: {config.get('model_name') or config.get('model_path') or config.get('model') or 'default'} (backend {config.get('backend')})",
         f"- sample: the first {args.episodes} episodes of {args.dataset} {config.get('split')}",
         f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, {platform.python_implementation()} "
         f"{platform.python_version()}; no GPU",

@@ -1,0 +1,139 @@
+"""Every script in eval/ runs at its smallest setting, so a refactor that breaks one
+fails here rather than the next time someone wants its figures. Each check reads
+what the script prints, not only its exit status. (grammar_numerics.py,
+navigator.py and ship_navigator.py have tests of their own.)"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from mapgpt_local.cli import main
+from tests.conftest import require
+
+REPO = Path(__file__).resolve().parents[1]
+EVAL = REPO / "eval"
+COVERED_ELSEWHERE = {"grammar_numerics.py", "navigator.py", "ship_navigator.py"}
+
+
+def script(name: str, *args, timeout: int = 600, env: dict | None = None) -> str:
+    done = subprocess.run([sys.executable, str(EVAL / name), *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, **(env or {})})
+    assert done.returncode == 0, f"{name} exited {done.returncode}:\n{done.stderr[-3000:]}"
+    return done.stdout
+
+
+def last_json(out: str) -> dict:
+    return json.loads([line for line in out.splitlines() if line.startswith("{")][-1])
+
+
+def test_every_eval_script_has_a_check():
+    checked = {name for name in globals() if name.startswith("test_")}
+    for path in sorted(EVAL.glob("*.py")) + sorted(EVAL.glob("*.sh")):
+        if path.name in COVERED_ELSEWHERE:
+            continue
+        stem = path.stem.replace("-", "_")
+        assert any(stem in name for name in checked), f"eval/{path.name} has no check in {Path(__file__).name}"
+
+
+def test_bench_sim(real_data):
+    figures = last_json(script("bench_sim.py", "--data-dir", real_data.root))
+    assert figures["sr"] == 100.0 and figures["episodes"] > 2000
+
+
+def test_bench_views():
+    require("PIL", extra="views")
+    figures = last_json(script("bench_views.py", "--viewpoints", "1", "--workers", "1"))
+    assert figures["views"] == 36 and figures["views_per_s"] > 0
+
+
+@pytest.mark.llama
+def test_bench_decoding():
+    require("llama_cpp", extra="llama")
+    figures = last_json(script("bench_decoding.py", "--prompts", "2", "--episodes", "1", "--thought-chars", "40",
+                               "--planning-chars", "20", "--free-tokens", "16"))
+    assert figures["backend"] == "llama-cpp" and figures["constrained_tps"] > 0 and figures["parse_failures"] == 0
+
+
+@pytest.mark.llama
+def test_bench_parallel():
+    require("llama_cpp", extra="llama")
+    out = script("bench_parallel.py", "--episodes", "2", "--levels", "1,2", "--thought-chars", "40",
+                 "--planning-chars", "20", "--max-actions", "1")
+    rows = [json.loads(line) for line in out.splitlines() if line.startswith("{")]
+    assert [r["parallel"] for r in rows] == [1, 2] and all(r["same_answers_as_sequential"] for r in rows)
+
+
+@pytest.mark.llama
+def test_bench_batch_cost():
+    require("llama_cpp", extra="llama")
+    out = script("bench_batch_cost.py", "--position", "64", "--repeats", "1", "--sequences", "2")
+    assert "next token of 8 sequence(s) in one decode" in out and "prompt rate in 256-token batches" in out
+    assert "no adapter, next tokens of 2 sequences" in out and "LoRA adapter.gguf, next tokens of 2" in out
+
+
+@pytest.mark.llama
+def test_bench_shared_cores():
+    require("llama_cpp", extra="llama")
+    figures = last_json(script("bench_shared_cores.py", "--limit", "1", "--hogs", "1", "--", "--max-actions", "1",
+                               "--thought-chars", "40", "--planning-chars", "20"))
+    assert figures["alone"] > 0 and figures["shared, --threads 1"] > 0
+
+
+@pytest.mark.hf
+def test_bench_train():
+    require("torch", "transformers", "peft", "gguf", extra="train")
+    figures = last_json(script("bench_train.py", "--steps", "1", "--batch", "1", "--precisions", "float32",
+                               "--threads", "2"))
+    assert figures["float32"]["samples_per_hour"] > 0
+
+
+@pytest.mark.llama
+def test_bench_vision():
+    require("llama_cpp", "gguf", extra="llama")
+    figures = last_json(script("bench_vision.py", "--prompts", "1"))
+    assert figures["llguidance_tps"] > 0 and figures["gbnf_tps"] > 0
+
+
+@pytest.mark.llama
+def test_constraint_study(tmp_path):
+    require("llama_cpp", extra="llama")
+    page = tmp_path / "study.md"
+    script("constraint_study.py", "--episodes", "1", "--temperatures", "0", "--output", page,
+           "--runs-dir", tmp_path / "runs", "--", "--max-actions", "1", "--thought-chars", "40")
+    text = page.read_text()
+    assert "| text, llguidance, T=0 | 1 |" in text and "| json, no grammar, T=0 | 1 |" in text
+
+
+@pytest.mark.llama
+def test_paper_tables(real_data, tmp_path):
+    require("llama_cpp", extra="llama")
+    page = tmp_path / "tables.md"
+    script("paper_tables.py", "--data-dir", real_data.root, "--tasks", "r2r", "--limit", "1", "--output", page,
+           "--runs-dir", tmp_path / "runs", "--", "--max-actions", "1", "--thought-chars", "40",
+           "--planning-chars", "20")
+    text = page.read_text()
+    assert "R2R" in text and "oracle" in text and "47.7" in text  # the paper's SR beside the local rows
+
+
+def test_probe_choices(tmp_path):
+    data = tmp_path / "rows"
+    assert main(["make-data", "--backend", "rule", "--holdout-scans", "0", "--output", str(data), "--quiet",
+                 "--limit", "6", "--variants", "map"]) == 0
+    (data / "heldout.jsonl").write_text((data / "train.jsonl").read_text())  # the demo has one scan to hold out
+    page = tmp_path / "probe.md"
+    script("probe_choices.py", "--data", data, "--epochs", "1", "--output", page)
+    assert "probe" in page.read_text().lower()
+
+
+def test_build_llama_server(tmp_path):
+    require("llama_cpp", extra="llama")
+    done = subprocess.run(["bash", str(EVAL / "build_llama_server.sh")], cwd=REPO, capture_output=True, text=True,
+                          timeout=600, env={**os.environ, "CONFIGURE_ONLY": "1", "OUT": str(tmp_path / "bin")})
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "configured: llama-server" in done.stdout
