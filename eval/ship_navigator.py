@@ -42,6 +42,10 @@ def _make_data_command(made: dict, output: str) -> str:
               f"--holdout-scans {made['holdout_scans']}"]
     if made.get("student"):
         flags += ["--student", f"--lora {made['lora']}", f"--beta {made['beta']}"]
+    if made.get("captions"):
+        flags.append(f"--captions {made['captions']}")
+    if made.get("objects", "auto") != "auto":
+        flags.append(f"--objects {made['objects']}")
     flags.append(f"--output {output}")
     return "mapgpt-local make-data " + " ".join(flags)
 
@@ -113,6 +117,7 @@ def main() -> int:
                                           "holdout_scans", "student", "beta", "lora", "options_layout", "system")},
                   "rows": d["rows"], "holdout_scans": d["holdout_scans"], "sha256": digest}
                  for d, f, digest in zip(summaries, folders, _as_list(settings["data_sha256"]))],
+        "observations": summaries[0]["settings"].get("observations"),
         "steps": step,
         "of_steps": settings["steps"],
         "samples": step * settings["batch"],
@@ -134,6 +139,8 @@ def main() -> int:
     for entry in entries:
         entry["training"] = {k: record[k] for k in ("train_command", "steps", "of_steps", "samples",
                                                     "train_seconds", "last_loss")}
+        if record["observations"]:
+            entry["training"]["observations"] = record["observations"]
     registry_path.write_text(json.dumps(registry, indent=2) + "\n")
     print(f"wrote {target} (step {step}, {record['samples']} samples, {seconds / 3600:.2f} h)")
     return 0

@@ -74,6 +74,23 @@ def build_backend(args):
     raise MapGPTError(f"unknown backend {name!r}")
 
 
+def observation_warning(args, observer, registry=None) -> str | None:
+    """One line when the model was trained on imported observations (its registry
+    record's ``training.observations``) and this run gives it no captions: it then
+    reads object lists or ``<nothing recognisable>``, inputs it was not trained on."""
+    if args.agent != "mapgpt" or args.backend not in ("llama-cpp", "transformers") or args.lora:
+        return None
+    from .llm.registry import ModelRegistry
+
+    spec = (registry or ModelRegistry.load()).resolve(args.model, backend=args.backend)
+    trained_on = (spec.training or {}).get("observations")
+    if not trained_on or observer.captions:
+        return None
+    source = trained_on.get("release", trained_on) if isinstance(trained_on, dict) else trained_on
+    return (f"warning: {spec.name} was trained on {source} observations, and this run has no captions "
+            "(pass --captions FILE from mapgpt-local import-observations); it goes on without them")
+
+
 def build_agents(args, data: DataDir):
     """``args.parallel`` agents for that many episodes in flight, and the summarizer.
 
@@ -116,7 +133,7 @@ def build_agent(args, data: DataDir, backend=None):
         image_root = args.image_root or data.root / "images"
         if not Path(image_root).is_dir():
             raise MapGPTError(f"--system one-stage needs images: {image_root} does not exist (pass --image-root)")
-    observer = Observer.from_data(data, captions=args.captions, image_root=image_root)
+    observer = Observer.from_data(data, captions=args.captions, image_root=image_root, object_source=args.objects)
     config = MapGPTConfig(
         prompt=PromptSettings(
             one_stage=one_stage,

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import fields
+from pathlib import Path
 
 from mapgpt_local.data import load_episodes
 from mapgpt_local.llm.simple import ScriptedBackend
@@ -19,9 +21,9 @@ def answer(letter: str, plan: str = "Go on toward the goal.") -> str:
 CONFIG_KEYS = {f.name for f in fields(MapGPTConfig)} - {"prompt"}
 
 
-def demo_agent(data, answers, *, one_stage=False, **settings) -> MapGPTAgent:
+def demo_agent(data, answers, *, one_stage=False, observer=None, **settings) -> MapGPTAgent:
     """``settings`` are PromptSettings fields, or MapGPTConfig fields."""
-    observer = Observer.from_data(data, image_root=data.root / "images" if one_stage else None)
+    observer = observer or Observer.from_data(data, image_root=data.root / "images" if one_stage else None)
     config_kw = {k: settings.pop(k) for k in list(settings) if k in CONFIG_KEYS}
     config = MapGPTConfig(prompt=PromptSettings(one_stage=one_stage, **settings), **config_kw)
     return MapGPTAgent(ScriptedBackend(list(answers)), observer, PromptTemplates.load(), config)
@@ -87,3 +89,19 @@ def episode_requests(data, episode_id: str, **prompt):
     """Every step request of one demo episode, in order."""
     episode = next(e for e in load_episodes(data, "demo", "demo") if e.id == episode_id)
     return recorded_requests(data, [episode], **prompt)
+
+
+def fake_navgpt(root: Path, data, scan: str) -> Path:
+    """A NavGPT-shaped release for one scan whose texts say which direction and
+    elevation they describe."""
+    viewpoints = data.graphs[scan].viewpoints
+    captions = {vp: [f"down: {vp} floor at {45 * i}\nmiddle: {vp} at {45 * i} degrees\ntop: {vp} ceiling at {45 * i}"
+                     for i in range(8)] for vp in viewpoints}
+    summaries = {vp: [f"All of {vp} toward {45 * i}." for i in range(8)] for vp in viewpoints}
+    objects = {vp: [{"lamp ": {"heading": 45.0 * i, "distance": 1.0}, f"chair_{i}": {"heading": 45.0 * i, "distance": 2.5},
+                     "chair": {"heading": 45.0 * i, "distance": 1.5}} for i in range(8)] for vp in viewpoints}
+    for folder, content in (("observations_list", captions), ("observations_list_summarized", summaries),
+                            ("objects_list", objects)):
+        (root / folder).mkdir(parents=True, exist_ok=True)
+        (root / folder / f"{scan}.json").write_text(json.dumps(content))
+    return root

@@ -80,6 +80,7 @@ def cmd_make_data(args) -> int:
     from ..identity import run_identity
     from ..navigator.make_data import make_data, variant_settings
     from ..navigator.teacher import TeacherBackend
+    from ..observe import Observer
 
     data = DataDir(args.data_dir or default_data_dir())
     split = args.split or ("demo" if args.dataset == "demo" else "train")
@@ -108,6 +109,10 @@ def cmd_make_data(args) -> int:
 
     settings = run_identity(args, data, split, None)
     settings["context_size"] = sizer.context_size
+    seen = Observer.from_data(data, captions=args.captions, object_source=args.objects)
+    # what the rows' observations were made from, for the trained model's record
+    settings["observations"] = ({**seen.captions.source, "objects_used": seen.objects_used}
+                                if seen.captions.source else None)
     print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); variants {', '.join(variants)}; "
           f"output {args.output}", file=sys.stderr)
     summary = make_data(data, episodes, build, teacher, args.output, variants=variants, holdout=args.holdout_scans,

@@ -56,6 +56,9 @@ def add_agent_args(g) -> None:
     g.add_argument("--prompts", type=Path, default=None, help="a folder of prompt templates (default: prompts/)")
     g.add_argument("--grammars", type=Path, default=None, help="a folder of grammar templates (default: grammars/)")
     g.add_argument("--captions", type=Path, default=None, help="captions JSON (default: <data>/captions.json when present)")
+    g.add_argument("--objects", default="auto", choices=["auto", "bboxes", "captions", "none"],
+                   help="the object list a two-stage observation names: the captions file's own (imported from a "
+                        "release) where it has them, else BBoxes.json (auto); or one of them, or none")
     g.add_argument("--image-root", type=Path, default=None, help="images for the one-stage system (default: <data>/images)")
     g.add_argument("--no-map", action="store_true", help="ablation: no trajectory, map or supplementary info")
     g.add_argument("--no-planning", action="store_true", help="ablation: no adaptive planning")

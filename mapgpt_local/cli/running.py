@@ -46,7 +46,7 @@ def cmd_run(args) -> int:
 
     from ..data import DataDir, default_data_dir, shard_episodes
     from ..data.sampling import select_episodes
-    from ..factory import build_agents
+    from ..factory import build_agents, observation_warning
     from ..identity import run_identity
     from ..rundir import RunDir
     from ..runner import run
@@ -63,6 +63,9 @@ def cmd_run(args) -> int:
     output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}{shard}-{time.strftime('%Y%m%d-%H%M%S')}"
     RunDir(output)  # a bad --output is refused before a model is loaded
     agent, summarize = build_agents(args, data)
+    warning = observation_warning(args, agent[0].observer) if hasattr(agent[0], "observer") else None
+    if warning:
+        print(warning, file=sys.stderr)
     in_flight = f", {len(agent)} in flight" if len(agent) > 1 else ""
     print(f"{len(episodes)} episodes from {data.root} ({args.dataset} {split}); agent {agent[0].name}{in_flight}; "
           f"output {output}", file=sys.stderr)

@@ -1,12 +1,15 @@
 """View descriptions for the two systems.
 
 Two-stage (text): ``<{caption}>, which also includes <{objects}>`` built from an
-optional captions file and the REVERIE ``BBoxes.json`` objects visible in the
-neighbour's view. One-stage (images): the image file of that view.
+optional captions file and an object list of the neighbour's view: the captions
+file's own (imported from NavGPT's or LangNav's release) or REVERIE's
+``BBoxes.json``. One-stage (images): the image file of that view.
 
 Captions file (``<data>/captions.json`` or ``--captions FILE``)::
 
     {"<scan>_<viewpoint>": {"<view index 0..35>": "a caption", ...}, ...}
+    {"<scan>_<viewpoint>": {"<view>": {"caption": "...", "objects": ["chair", ...]}, ...},
+     "__source__": {"release": "navgpt", ...}}       (as import-observations writes it)
 """
 
 from __future__ import annotations
@@ -58,9 +61,18 @@ class ObjectIndex:
         return [o["name"] for o in objects.values() if o.get("visible_pos")]
 
 
+OBJECT_SOURCES = ("auto", "bboxes", "captions", "none")
+SOURCE_KEY = "__source__"
+
+
 @dataclass
 class CaptionStore:
+    """Captions per view, with the object lists an imported file carries, and what
+    made the file (``source``: the importer's settings; None for a hand-made one)."""
+
     captions: dict
+    source: dict | None = None
+    has_objects: bool = False  # whether any view carries the file's own object list
 
     @classmethod
     def from_file(cls, path: Path | None, *, required: bool = False) -> "CaptionStore":
@@ -76,13 +88,36 @@ class CaptionStore:
             raise DataError(f"{path}: malformed JSON ({exc})") from None
         if not isinstance(data, dict):
             raise DataError(f"{path}: expected {{\"<scan>_<viewpoint>\": {{\"<view>\": caption}}}}")
+        source = data.pop(SOURCE_KEY, None)
+        has_objects = False
         for key, views in data.items():
-            if not isinstance(views, dict) or not all(isinstance(c, str) for c in views.values()):
-                raise DataError(f"{path}: entry {key!r} must map view indices to caption strings")
-        return cls(data)
+            if not isinstance(views, dict) or not all(_is_view_entry(c) for c in views.values()):
+                raise DataError(f"{path}: entry {key!r} must map view indices to caption strings "
+                                "(or {\"caption\": str, \"objects\": [str]})")
+            has_objects = has_objects or any(isinstance(c, dict) and "objects" in c for c in views.values())
+        return cls(data, source if isinstance(source, dict) else None, has_objects)
+
+    def _entry(self, scan: str, viewpoint: str, view: int):
+        return self.captions.get(f"{scan}_{viewpoint}", {}).get(str(view))
 
     def get(self, scan: str, viewpoint: str, view: int) -> str | None:
-        return self.captions.get(f"{scan}_{viewpoint}", {}).get(str(view))
+        entry = self._entry(scan, viewpoint, view)
+        return entry.get("caption") if isinstance(entry, dict) else entry
+
+    def objects(self, scan: str, viewpoint: str, view: int) -> list[str] | None:
+        """The file's own object list for the view, None where it has none."""
+        entry = self._entry(scan, viewpoint, view)
+        return entry.get("objects") if isinstance(entry, dict) else None
+
+    def __bool__(self) -> bool:
+        return bool(self.captions)
+
+
+def _is_view_entry(entry) -> bool:
+    if isinstance(entry, str):
+        return True
+    return (isinstance(entry, dict) and isinstance(entry.get("caption"), str)
+            and all(isinstance(o, str) for o in entry.get("objects", [])))
 
 
 @dataclass
@@ -105,19 +140,41 @@ class Observer:
     objects: ObjectIndex
     captions: CaptionStore
     images: ImageStore | None = None
+    object_source: str = "auto"  # OBJECT_SOURCES: which object list a view's observation names
 
     @classmethod
-    def from_data(cls, data, *, captions: Path | None = None, image_root: Path | None = None) -> "Observer":
+    def from_data(cls, data, *, captions: Path | None = None, image_root: Path | None = None,
+                  object_source: str = "auto") -> "Observer":
         """An observer over a data directory: its BBoxes objects, ``captions`` (default
-        ``<data>/captions.json`` when present) and, for the one-stage system, ``image_root``."""
+        ``<data>/captions.json`` when present) and, for the one-stage system, ``image_root``.
+        ``object_source``: ``auto`` (the captions file's object lists where it has
+        them, else BBoxes), ``bboxes``, ``captions`` or ``none``."""
+        if object_source not in OBJECT_SOURCES:
+            raise DataError(f"unknown object source {object_source!r} ({', '.join(OBJECT_SOURCES)})")
         captions_store = (CaptionStore.from_file(captions, required=True) if captions is not None
                           else CaptionStore.from_file(data.root / "captions.json"))
+        if object_source == "captions" and not captions_store.has_objects:
+            raise DataError("--objects captions: the captions file holds no object lists "
+                            "(mapgpt-local import-observations writes them)")
         return cls(ObjectIndex(data.bboxes), captions_store,
-                   ImageStore(Path(image_root)) if image_root is not None else None)
+                   ImageStore(Path(image_root)) if image_root is not None else None, object_source)
+
+    @property
+    def objects_used(self) -> str:
+        """Which object list the observations name: bboxes, captions or none."""
+        if self.object_source == "auto":
+            return "captions" if self.captions.has_objects else "bboxes"
+        return self.object_source
+
+    def view_objects(self, scan: str, viewpoint: str, view: int) -> list[str]:
+        used = self.objects_used
+        if used == "captions":
+            return self.captions.objects(scan, viewpoint, view) or []
+        return self.objects.in_view(scan, viewpoint, view) if used == "bboxes" else []
 
     def describe(self, scan: str, viewpoint: str, view: int) -> ViewDescription:
         caption = self.captions.get(scan, viewpoint, view)
-        objects = count_objects(self.objects.in_view(scan, viewpoint, view))
+        objects = count_objects(self.view_objects(scan, viewpoint, view))
         if caption and objects:
             text = f"<{caption}>, which also includes <{objects}>"
         elif caption:
