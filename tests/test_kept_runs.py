@@ -1,4 +1,5 @@
-"""The evaluation runs kept in the repository (``eval/results/val_unseen``) are what
+"""The evaluation runs kept in the repository (``eval/results/val_unseen``, and with
+imported observations ``eval/results/val_unseen_captions``) are what
 their tables say: every finished episode is one of the run's seeded selection, and
 its scores are the official scorer's for its own trajectory."""
 
@@ -14,7 +15,8 @@ from mapgpt_local.runner import score_submission
 
 REPO = Path(__file__).resolve().parents[1]
 KEPT = REPO / "eval" / "results" / "val_unseen"
-RUNS = sorted(d for d in KEPT.glob("*/*") if has_episodes(d)) if KEPT.is_dir() else []
+KEPT_FOLDERS = [KEPT, REPO / "eval" / "results" / "val_unseen_captions"]
+RUNS = sorted(d for folder in KEPT_FOLDERS if folder.is_dir() for d in folder.glob("*/*") if has_episodes(d))
 
 
 def test_there_are_kept_runs():
@@ -22,7 +24,7 @@ def test_there_are_kept_runs():
     assert all((d / CONFIG).is_file() for d in RUNS)
 
 
-@pytest.mark.parametrize("run_dir", RUNS, ids=[f"{d.parent.name}/{d.name}" for d in RUNS])
+@pytest.mark.parametrize("run_dir", RUNS, ids=[f"{d.parents[1].name}/{d.parent.name}/{d.name}" for d in RUNS])
 def test_a_kept_run_rescores_from_its_trajectories(run_dir, real_data, tmp_path):
     config = read_config(run_dir)
     assert config["split"] == "val_unseen" and config["seed"] == 0
@@ -41,3 +43,14 @@ def test_a_kept_run_rescores_from_its_trajectories(run_dir, real_data, tmp_path)
         # an adapter the repository ships is the one the run loaded
         shipped = REPO / "models" / Path(config["lora_path"]).parent.name / Path(config["lora_path"]).name
         assert shipped.is_file() and file_digest(shipped) == config["lora_digest"]
+
+
+@pytest.mark.parametrize("run_dir", [d for d in RUNS if d.parents[1].name == "val_unseen_captions"],
+                         ids=lambda d: f"{d.parent.name}/{d.name}")
+def test_a_kept_captions_run_read_imported_observations(run_dir):
+    config = read_config(run_dir)
+    assert config["captions"] and config["captions_file"], "a captions row names its captions file and digest"
+    moves = [o["text"] for f in sorted((run_dir / "episodes").glob("*.json"))[:20]
+             for step in json.loads(f.read_text())["steps"] for o in step["options"] if o["kind"] == "move"]
+    blind = sum("<nothing recognisable>" in t for t in moves)
+    assert moves and blind < 0.05 * len(moves), f"{blind} of {len(moves)} move options read <nothing recognisable>"
