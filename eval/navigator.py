@@ -528,9 +528,9 @@ def main() -> int:
     parser.add_argument("--no-run", action="store_true",
                         help="compare: run nothing, tabulate the rows' runs as they stand (a row still running "
                              "shows on the episodes every row has finished)")
-    parser.add_argument("--training", nargs="+", type=named_path, default=[], metavar="NAME=DIR",
+    parser.add_argument("--training", nargs="+", action="extend", type=named_path, default=[], metavar="NAME=DIR",
                         help="training: training runs' folders to set side by side")
-    parser.add_argument("--run", nargs="+", type=named_path, default=[], metavar="NAME=DIR",
+    parser.add_argument("--run", nargs="+", action="extend", type=named_path, default=[], metavar="NAME=DIR",
                         help="runs: run directories to report side by side, the first the reference")
     parser.add_argument("--up-to", type=int, default=None,
                         help="training: compare the first N steps (default: the fewest any run has)")
