@@ -169,3 +169,19 @@ def test_a_model_trained_on_observations_warns_when_a_run_has_none(tmp_path):
     assert warning.startswith("warning: eyes was trained on navgpt observations") and "\n" not in warning
     assert observation_warning(args("eyes"), with_captions, registry) is None
     assert observation_warning(args("blind"), blind_run, registry) is None
+
+
+def test_the_registry_captions_navigator_names_its_observations():
+    from mapgpt_local.identity import file_digest
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    registry = ModelRegistry.load()
+    for name in ("gemma3-270m-nav-captions", "gemma3-270m-nav-captions-hf"):
+        spec = registry.models[name]
+        observations = spec.training["observations"]
+        assert observations["release"] == "navgpt" and observations["text"] == "elevation"
+        adapter = spec.lora_path()
+        record = json.loads((adapter.parent / "training.json").read_text())
+        assert record["observations"] == observations and file_digest(adapter) == record["adapter_gguf_sha256"]
+        assert "--captions" in record["data_command"]
+    assert "observations" not in registry.models["gemma3-270m-nav"].training  # the blind navigator reads none
