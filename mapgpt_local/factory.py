@@ -74,21 +74,29 @@ def build_backend(args):
     raise MapGPTError(f"unknown backend {name!r}")
 
 
-def observation_warning(args, observer, registry=None) -> str | None:
+def observation_warning(backend, observer) -> str | None:
     """One line when the model was trained on imported observations (its registry
     record's ``training.observations``) and this run gives it no captions: it then
     reads object lists or ``<nothing recognisable>``, inputs it was not trained on."""
-    if args.agent != "mapgpt" or args.backend not in ("llama-cpp", "transformers") or args.lora:
-        return None
-    from .llm.registry import ModelRegistry
-
-    spec = (registry or ModelRegistry.load()).resolve(args.model, backend=args.backend)
-    trained_on = (spec.training or {}).get("observations")
+    trained_on = getattr(backend, "trained_on", None)
     if not trained_on or observer.captions:
         return None
     source = trained_on.get("release", trained_on) if isinstance(trained_on, dict) else trained_on
-    return (f"warning: {spec.name} was trained on {source} observations, and this run has no captions "
+    return (f"warning: {backend.model} was trained on {source} observations, and this run has no captions "
             "(pass --captions FILE from mapgpt-local import-observations); it goes on without them")
+
+
+def build_observer(args, data: DataDir):
+    """What the agent sees: the captions, object lists and (one-stage) images the
+    command line names. Read-only, so every agent of a run shares one."""
+    from .observe import Observer
+
+    image_root = None
+    if args.system == "one-stage":
+        image_root = args.image_root or data.root / "images"
+        if not Path(image_root).is_dir():
+            raise MapGPTError(f"--system one-stage needs images: {image_root} does not exist (pass --image-root)")
+    return Observer.from_data(data, captions=args.captions, image_root=image_root, object_source=args.objects)
 
 
 def build_agents(args, data: DataDir):
@@ -106,37 +114,33 @@ def build_agents(args, data: DataDir):
     if n > 1 and args.agent == "mapgpt" and args.backend == "llama-cpp" and args.weight_layout == "repacked":
         raise MapGPTError("--parallel with --weight-layout repacked would make answers depend on the episodes in "
                           "flight (repacked kernels round differently for batches): use the plain layout")
-    agent, summarize = build_agent(args, data)
+    observer = build_observer(args, data) if args.agent == "mapgpt" else None
+    agent, summarize = build_agent(args, data, observer=observer)
     if n == 1 or args.agent != "mapgpt":
         return [agent] + [build_agent(args, data)[0] for _ in range(n - 1)], summarize
     if not agent.backend.capabilities.parallel:
         raise MapGPTError(f"--parallel with --backend {args.backend} needs episodes that do not share its answers"
                           + (": a script keyed by episode id (a plain list is answered in arrival order)"
                              if args.backend == "scripted" else ""))
-    others = [build_agent(args, data, backend=b)[0] for b in agent.backend.siblings()[: n - 1]]
-    return [agent] + others + [build_agent(args, data)[0] for _ in range(n - 1 - len(others))], summarize
+    others = [build_agent(args, data, backend=b, observer=observer)[0] for b in agent.backend.siblings()[: n - 1]]
+    more = [build_agent(args, data, observer=observer)[0] for _ in range(n - 1 - len(others))]
+    return [agent] + others + more, summarize
 
 
-def build_agent(args, data: DataDir, backend=None):
-    """The agent, and the function that adds its run-level figures to metrics.json."""
+def build_agent(args, data: DataDir, backend=None, observer=None):
+    """The agent, and the function that adds its run-level figures to metrics.json.
+    ``backend`` and ``observer``: shared ones (default: built from ``args``)."""
     if args.agent != "mapgpt":
         cls = BASELINES[args.agent]
         return (cls(seed=args.seed) if args.agent == "random" else cls()), None
 
     from .mapgpt import MapGPTAgent, MapGPTConfig, PromptSettings, PromptTemplates
-    from .observe import Observer
     from .runlog import summarize_rows
 
-    one_stage = args.system == "one-stage"
-    image_root = None
-    if one_stage:
-        image_root = args.image_root or data.root / "images"
-        if not Path(image_root).is_dir():
-            raise MapGPTError(f"--system one-stage needs images: {image_root} does not exist (pass --image-root)")
-    observer = Observer.from_data(data, captions=args.captions, image_root=image_root, object_source=args.objects)
+    observer = build_observer(args, data) if observer is None else observer
     config = MapGPTConfig(
         prompt=PromptSettings(
-            one_stage=one_stage,
+            one_stage=args.system == "one-stage",
             use_map=not args.no_map,
             use_planning=not args.no_planning,
             map_format=args.map_format,

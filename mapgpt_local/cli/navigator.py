@@ -76,11 +76,10 @@ def cmd_make_data(args) -> int:
 
     from ..data import DataDir, default_data_dir
     from ..data.sampling import select_episodes
-    from ..factory import build_agent, build_backend
+    from ..factory import build_agent, build_backend, build_observer
     from ..identity import run_identity
     from ..navigator.make_data import make_data, variant_settings
     from ..navigator.teacher import TeacherBackend
-    from ..observe import Observer
 
     data = DataDir(args.data_dir or default_data_dir())
     split = args.split or ("demo" if args.dataset == "demo" else "train")
@@ -101,7 +100,7 @@ def cmd_make_data(args) -> int:
                               seed=args.seed)
 
     def build(variant, backend):
-        agent, _ = build_agent(args, data, backend=backend)
+        agent, _ = build_agent(args, data, backend=backend, observer=seen)
         agent.config = dataclasses.replace(agent.config, prompt=variant_settings(agent.config.prompt, variant))
         backend.planning = agent.config.prompt.use_planning
         backend.use_map = agent.config.prompt.use_map
@@ -109,7 +108,7 @@ def cmd_make_data(args) -> int:
 
     settings = run_identity(args, data, split, None)
     settings["context_size"] = sizer.context_size
-    seen = Observer.from_data(data, captions=args.captions, object_source=args.objects)
+    seen = build_observer(args, data)
     # what the rows' observations were made from, for the trained model's record
     settings["observations"] = ({**seen.captions.source, "objects_used": seen.objects_used}
                                 if seen.captions.source else None)

@@ -63,7 +63,7 @@ def cmd_run(args) -> int:
     output = args.output or Path("runs") / f"{args.dataset}-{split.replace(',', '+')}-{args.agent}{shard}-{time.strftime('%Y%m%d-%H%M%S')}"
     RunDir(output)  # a bad --output is refused before a model is loaded
     agent, summarize = build_agents(args, data)
-    warning = observation_warning(args, agent[0].observer) if hasattr(agent[0], "observer") else None
+    warning = observation_warning(agent[0].backend, agent[0].observer) if hasattr(agent[0], "observer") else None
     if warning:
         print(warning, file=sys.stderr)
     in_flight = f", {len(agent)} in flight" if len(agent) > 1 else ""

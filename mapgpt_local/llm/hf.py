@@ -295,11 +295,12 @@ def load(spec: ModelSpec, *, n_ctx=None, grammar_dir=None, action_scores=False, 
     see ``decoding.loop.decode_answer``."""
     path = spec.locate()
     model, tokenizer, processor = load_model(path, spec.gguf, spec.images or _is_multimodal(path))
+    trained_on = None if lora else spec.trained_on()
     lora = lora or spec.lora_path()
     if lora is not None:
         model = with_adapter(model, Path(lora))
     engine = TransformersEngine(model, tokenizer, processor, spec.name, context_size(spec, model, n_ctx), grammar_dir)
-    return LocalBackend(engine, engine.sequence, action_scores, forced_tokens)
+    return LocalBackend(engine, engine.sequence, action_scores, forced_tokens, trained_on)
 
 
 def context_size(spec: ModelSpec, model, n_ctx: int | None = None) -> int:

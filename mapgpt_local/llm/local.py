@@ -125,6 +125,8 @@ class LocalBackend:
     sequence: KVSequence
     action_scores: bool = False
     forced_tokens: str = "one-at-a-time"  # how the decoding loop evaluates forced tokens (decode_answer)
+    # the observations its registry record says the model was trained on (None: none, or unknown)
+    trained_on: dict | str | None = None
     _letters: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _last_prompt: list[int] = field(default_factory=list, init=False, repr=False)
@@ -151,8 +153,8 @@ class LocalBackend:
 
     def siblings(self) -> list["LocalBackend"]:
         """Backends on the engine's other sequences (same model, same settings)."""
-        return [LocalBackend(self.engine, s, self.action_scores, self.forced_tokens) for s in self.engine.sequences()
-                if s is not self.sequence]
+        return [LocalBackend(self.engine, s, self.action_scores, self.forced_tokens, self.trained_on)
+                for s in self.engine.sequences() if s is not self.sequence]
 
     # -- tokens -------------------------------------------------------------
     def count_tokens(self, text: str) -> int:

@@ -71,6 +71,10 @@ class ModelSpec:
             raise ModelError(f"model {self.name!r}: its adapter {path} does not exist")
         return path
 
+    def trained_on(self) -> dict | str | None:
+        """The observations its ``training`` record names (``None``: none, or not recorded)."""
+        return (self.training or {}).get("observations") or None
+
     def mmproj(self) -> Path | None:
         value = self.source.get("mmproj")
         return Path(value).expanduser() if value else None

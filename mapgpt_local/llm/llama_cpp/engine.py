@@ -193,6 +193,7 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
     check_version(llama_cpp)
     path = spec.locate()
     check_gguf(path)
+    trained_on = None if lora else spec.trained_on()
     lora = lora or spec.lora_path()
     projector = Path(mmproj) if mmproj else spec.mmproj()
     n_ctx = n_ctx or spec.context_size
@@ -209,14 +210,14 @@ def load(spec: ModelSpec, *, n_ctx=None, threads=None, seed=0, grammar_engine="l
         # Free the projector while Python can still run the handler's cleanup;
         # left to interpreter shutdown it fails writing to a closed stdout.
         weakref.finalize(engine, llm.close)
-        return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens)
+        return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens, trained_on)
     llm = _load_llama(path, vocab_only=True)
     weights = Weights(path, repacked=weight_layout == "repacked")
     context = SequenceContext(weights, sequences, n_ctx, threads, lora=weights.lora(lora) if lora else None)
     engine = LlamaCppEngine(llm, weights.vocabulary, list(context.sequences), weights=weights, context=context,
                             **settings)
     engine.chat_prompt("system", "user")  # a broken chat template fails here, not in the first episode
-    return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens)
+    return LocalBackend(engine, engine.held_sequences[0], action_scores, forced_tokens, trained_on)
 
 
 def default_threads() -> int:
