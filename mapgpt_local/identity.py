@@ -29,6 +29,12 @@ def folder_digests(folder: Path) -> dict[str, str]:
     return {p.name: file_digest(p) for p in sorted(Path(folder).iterdir()) if p.is_file()}
 
 
+def template_digests(folder: Path) -> dict[str, str]:
+    """Digests of a prompts/ or grammars/ folder's files but its README: a run reads
+    the templates, and editing their documentation changes no result."""
+    return {name: digest for name, digest in folder_digests(folder).items() if not name.upper().startswith("README")}
+
+
 def path_digest(path: Path) -> str:
     """sha256 of a file, or of a folder's file digests (a model or adapter may be either)."""
     path = Path(path)
@@ -87,9 +93,9 @@ def run_identity(args, data: DataDir, split: str, agent=None) -> dict:
     if args.dataset in ("reverie", "demo") or args.agent == "mapgpt":
         config["bboxes"] = file_digest(data.bboxes_file) if data.bboxes_file.is_file() else None
     if args.agent == "mapgpt":
-        config["prompt_files"] = folder_digests(args.prompts or resource_dir("prompts"))
+        config["prompt_files"] = template_digests(args.prompts or resource_dir("prompts"))
         config["completion_layout"] = file_digest(resource_dir("prompts") / "completion_layout.txt")
-        config["grammar_files"] = folder_digests(args.grammars or resource_dir("grammars"))
+        config["grammar_files"] = template_digests(args.grammars or resource_dir("grammars"))
         captions = args.captions or data.root / "captions.json"
         config["captions_file"] = file_digest(captions) if Path(captions).is_file() else None
         model, config["model_digest"] = _resolved_model(args)

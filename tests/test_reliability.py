@@ -148,6 +148,9 @@ def test_a_resume_refuses_edited_prompt_and_grammar_files(tmp_path, capsys):
     one_line_error(capsys, "prompt_files")
     step.write_text(step.read_text().split("\n", 1)[1])
     assert run_cli(*base) == 0
+    for folder in (prompts, grammars):  # their documentation is not part of a run
+        (folder / "README.md").write_text((folder / "README.md").read_text() + "\nA note.\n")
+    assert run_cli(*base) == 0
     (grammars / "answer.regex").write_text((grammars / "answer.regex").read_text() + " ")
     assert run_cli(*base) == 2
     one_line_error(capsys, "grammar_files")
