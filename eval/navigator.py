@@ -86,20 +86,26 @@ def run(args: list[str], run_dir: Path) -> dict:
     return metrics
 
 
+THOUGHT_MOVE_WORDS = "`So I ... to Place N`, as the expert's answers do"
+
+
 def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
     """The share of decisions that were the expert's with its 95% interval over the
-    episodes of ``choices`` (``run_choices``), and the chance figure in the same states
-    (two table cells)."""
+    episodes of ``choices`` (``run_choices``), the chance figure in the same states, and
+    the share of decisions whose Thought named a move that the action then took (three
+    table cells)."""
     import numpy as np
 
     if not choices:
-        return " | "
+        return " | | "
     r = np.array([c.expert for c in choices], float)
     m = np.array([c.decisions for c in choices], float)
     chance = sum(c.by_chance for c in choices) / m.sum()
     idx = resample_indices(len(m), samples, seed)
     low, high = np.percentile(100 * r[idx].sum(1) / np.maximum(m[idx].sum(1), 1), [2.5, 97.5])
-    return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f}"
+    named = sum(c.thought_moves for c in choices)
+    acted = f"{100 * sum(c.acted_on_thought for c in choices) / named:.1f} (of {named})" if named else "–"
+    return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f} | {acted}"
 
 
 def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
@@ -295,8 +301,9 @@ def curve(args) -> list[str]:
     select = ["--dataset", "r2r", "--data-dir", str(args.data_dir), "--split", "train", "--scans", ",".join(held),
               "--sample", str(args.episodes), "--seed", "0", *args.extra]
     rows = ["| step | training samples | SR | OSR | SPL | NE | expert's choice % [95%] | by chance % "
-            "| validation loss | choice-token loss | letter right (teacher-forced) | s/step | code |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+            "| Thought's move taken % | validation loss | choice-token loss | letter right (teacher-forced) "
+            "| s/step | code |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(m: dict, run_dir: Path) -> str:
         return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir))}"
@@ -424,8 +431,10 @@ def compare(args) -> list[str]:
         if agreement:
             sections += [f"Decisions that were the expert's on the same {len(report.common)} episodes (any option "
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
-                         "random pick among the same options in the same states:", "",
-                         "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
+                         "random pick among the same options in the same states, and how often a Thought that "
+                         f"names its move ({THOUGHT_MOVE_WORDS}) is followed by the action to that place:", "",
+                         "| run | expert's choice % [95%] | by chance % | Thought's move taken % |", "|---|---|---|---|",
+                         *agreement, ""]
         # a question is asked of every row with a run, in the table above (--only) or not
         with_runs = {row_name(label): args.runs_dir / task / row_name(label) for label, _ in grid
                      if has_episodes(args.runs_dir / task / row_name(label))}
@@ -455,8 +464,10 @@ def runs_side_by_side(args) -> list[str]:
                  for d in dirs]
     return [render_markdown(report), "",
             f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "
-            "among the same options in the same states:", "",
-            "| run | expert's choice % [95%] | by chance % |", "|---|---|---|", *agreement, ""]
+            "among the same options in the same states, and how often a Thought that names its move "
+            f"({THOUGHT_MOVE_WORDS}) is followed by the action to that place:", "",
+            "| run | expert's choice % [95%] | by chance % | Thought's move taken % |", "|---|---|---|---|",
+            *agreement, ""]
 
 
 def trainings(args) -> list[str]:

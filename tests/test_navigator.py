@@ -103,10 +103,23 @@ def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     assert cli("run", "--backend", "rule", "--output", rule, "--stop-after", "0", "--quiet") == 0
     scored = run_choices(expert)
     assert len(scored) == 21 and all(c.expert == c.decisions > 0 for c in scored)
+    # the expert's Thought names each move it makes, and its action takes it
+    assert sum(c.thought_moves for c in scored) > 21 and all(c.acted_on_thought == c.thought_moves for c in scored)
     assert 0 < sum(c.by_chance for c in scored) < sum(c.decisions for c in scored)
     by_rule = run_choices(rule)
     assert len(by_rule) == 21 and sum(c.expert for c in by_rule) < sum(c.decisions for c in by_rule)
     assert run_choices(tmp_path / "nothing-logged") == []
+
+
+def test_the_move_a_thought_names_is_read_as_the_expert_writes_it():
+    from mapgpt_local.navigator.agreement import option_place, thought_move
+
+    answer = "Thought: Next: 'go up'. So I turn right to Place 14: <stairs>.\nDistance: 3 m\nAction: C"
+    assert thought_move(answer) == "14"
+    assert thought_move("Thought: I am at the goal. So I stop.\nAction: A") is None
+    assert thought_move("Thought: Place 3 looks right.\nAction: B") is None  # no move said
+    assert option_place("go forward to Place 7: <a hallway>, which also includes <door>") == "7"
+    assert option_place("stop") is None
 
 
 def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
@@ -169,7 +182,7 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
-    assert f"| words | {share:.1f} [" in text
+    assert f"| words | {share:.1f} [" in text and "Thought's move taken %" in text
     for bad in ("words=", "=x"):  # NAME=PATH is checked by the one parser every mode shares
         done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", bad],
                               capture_output=True, text=True, timeout=120)

@@ -9,6 +9,7 @@ score there. A policy that reads nothing from its prompt sits at the chance figu
 from __future__ import annotations
 
 import json
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -27,6 +28,25 @@ class EpisodeChoices:
     decisions: int
     expert: int  # decisions whose option is as short to the goal as the expert's
     by_chance: float  # what a uniformly random pick among the same options gets on average
+    thought_moves: int = 0  # decisions whose Thought names the place it moves to ("So I ... to Place N")
+    acted_on_thought: int = 0  # of those, decisions whose action leads to that very place
+
+
+# how the expert's Thought, and so a trained navigator's, names the move it decides on
+_THOUGHT_MOVE = re.compile(r"So I [^.]*? to Place (\d+)")
+_OPTION_PLACE = re.compile(r"\bPlace (\d+)")
+
+
+def thought_move(answer: str) -> str | None:
+    """The place number an answer's Thought says it moves to, if it says so."""
+    found = _THOUGHT_MOVE.search(answer)
+    return found.group(1) if found else None
+
+
+def option_place(text: str) -> str | None:
+    """The place number an option's text leads to (``turn left to Place 4: ...``)."""
+    found = _OPTION_PLACE.search(text)
+    return found.group(1) if found else None
 
 
 def expert_labels(graph: NavGraph, goal: str, here: str, options: Sequence[OfferedOption]) -> frozenset[str]:
@@ -53,11 +73,16 @@ def run_choices(run_dir: Path) -> list[EpisodeChoices]:
             raise DataError(f"{run_dir}: episode {pred['instr_id']} is not in {config['dataset']} {config['split']}")
         graph, goal = data.graphs[pred["scan"]], goals[pred["instr_id"]]
         expert, chance, steps = 0, 0.0, json.loads(record_path.read_text())["steps"]
+        named = acted = 0
         for step in steps:
             options = [OfferedOption(o["label"], o["kind"], o["text"], o.get("place"), o.get("viewpoint"))
                        for o in step["options"]]
             right = expert_labels(graph, goal, step["viewpoint"], options)
             expert += step["action"]["label"] in right
             chance += len(right) / len(options)
-        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance))
+            place = thought_move(step.get("raw") or "")
+            if place is not None:
+                named += 1
+                acted += option_place(step["action"]["text"]) == place
+        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted))
     return out
