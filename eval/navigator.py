@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
-from mapgpt_local.navigator.agreement import run_choices  # noqa: E402
+from mapgpt_local.navigator.agreement import option_place, run_choices, thought_move  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
@@ -140,13 +140,7 @@ def prompt_options(user: str) -> list[str]:
 
 def _option_places(user: str) -> dict[str, str | None]:
     """The prompt's option letters (in order), each with the place it leads to."""
-    import re
-
-    places = {}
-    for option in prompt_options(user):
-        place = re.search(r"\bPlace (\d+)", option)
-        places[option.split(".", 1)[0]] = place.group(1) if place else None
-    return places
+    return {option.split(".", 1)[0]: option_place(option) for option in prompt_options(user)}
 
 
 def _option_labels(user: str) -> list[str]:
@@ -157,17 +151,15 @@ def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, int, in
     """(answers whose Thought names its move's place as the expert's texts do, "... to
     Place N": of those, how many name the expert's place, and how many give the letter
     of the place they name)."""
-    import re
-
     named = right = agree = 0
     for row, answer in zip(rows, answers):
         places = _option_places(next(m["content"] for m in row["messages"] if m["role"] == "user"))
-        move = re.search(r"So I [^.]*? to Place (\d+)", answer["text"])
+        move = thought_move(answer["text"])
         if move is None:
             continue
         named += 1
-        right += places.get(answer["expert"]) == move.group(1)
-        agree += places.get(answer["chosen"]) == move.group(1)
+        right += places.get(answer["expert"]) == move
+        agree += places.get(answer["chosen"]) == move
     return named, right, agree
 
 
