@@ -99,6 +99,8 @@ def cmd_make_data(args) -> int:
                               detour=args.detour, student=sizer if args.student else None, beta=args.beta,
                               seed=args.seed)
 
+    seen = build_observer(args, data)  # one for every variant's agent
+
     def build(variant, backend):
         agent, _ = build_agent(args, data, backend=backend, observer=seen)
         agent.config = dataclasses.replace(agent.config, prompt=variant_settings(agent.config.prompt, variant))
@@ -108,7 +110,6 @@ def cmd_make_data(args) -> int:
 
     settings = run_identity(args, data, split, None)
     settings["context_size"] = sizer.context_size
-    seen = build_observer(args, data)
     # what the rows' observations were made from, for the trained model's record
     settings["observations"] = ({**seen.captions.source, "objects_used": seen.objects_used}
                                 if seen.captions.source else None)
