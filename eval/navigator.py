@@ -87,17 +87,21 @@ def run(args: list[str], run_dir: Path) -> dict:
 
 
 THOUGHT_MOVE_WORDS = "`So I ... to Place N`, as the expert's answers do"
+CHOICE_COLUMNS = "expert's choice % [95%] | by chance % | Thought's move taken % | Thought's move the expert's %"
+CHOICE_WORDS = (f"how often a Thought that names its move ({THOUGHT_MOVE_WORDS}) is followed by the action to "
+                "that place, and how often the place it names is the expert's choice (what an action tied to the "
+                "Thought would have scored in the same states)")
 
 
 def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
     """The share of decisions that were the expert's with its 95% interval over the
     episodes of ``choices`` (``run_choices``), the chance figure in the same states, and
-    the share of decisions whose Thought named a move that the action then took (three
-    table cells)."""
+    of decisions whose Thought named a move, the share the action then took and the
+    share that named the expert's choice (four table cells)."""
     import numpy as np
 
     if not choices:
-        return " | | "
+        return " | | | "
     r = np.array([c.expert for c in choices], float)
     m = np.array([c.decisions for c in choices], float)
     chance = sum(c.by_chance for c in choices) / m.sum()
@@ -105,7 +109,8 @@ def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
     low, high = np.percentile(100 * r[idx].sum(1) / np.maximum(m[idx].sum(1), 1), [2.5, 97.5])
     named = sum(c.thought_moves for c in choices)
     acted = f"{100 * sum(c.acted_on_thought for c in choices) / named:.1f} (of {named})" if named else "–"
-    return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f} | {acted}"
+    right = f"{100 * sum(c.thought_expert for c in choices) / named:.1f}" if named else "–"
+    return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f} | {acted} | {right}"
 
 
 def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
@@ -292,10 +297,9 @@ def curve(args) -> list[str]:
         snapshots = [s for s in snapshots if int(s.name.split("-")[1]) in wanted]
     select = ["--dataset", "r2r", "--data-dir", str(args.data_dir), "--split", "train", "--scans", ",".join(held),
               "--sample", str(args.episodes), "--seed", "0", *args.extra]
-    rows = ["| step | training samples | SR | OSR | SPL | NE | expert's choice % [95%] | by chance % "
-            "| Thought's move taken % | validation loss | choice-token loss | letter right (teacher-forced) "
-            "| s/step | code |",
-            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+    rows = [f"| step | training samples | SR | OSR | SPL | NE | {CHOICE_COLUMNS} "
+            "| validation loss | choice-token loss | letter right (teacher-forced) | s/step | code |",
+            "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(m: dict, run_dir: Path) -> str:
         return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir))}"
@@ -423,9 +427,8 @@ def compare(args) -> list[str]:
         if agreement:
             sections += [f"Decisions that were the expert's on the same {len(report.common)} episodes (any option "
                          "as short to the annotated path's end, stop only there; interval over episodes), beside a uniformly "
-                         "random pick among the same options in the same states, and how often a Thought that "
-                         f"names its move ({THOUGHT_MOVE_WORDS}) is followed by the action to that place:", "",
-                         "| run | expert's choice % [95%] | by chance % | Thought's move taken % |", "|---|---|---|---|",
+                         f"random pick among the same options in the same states, and {CHOICE_WORDS}:", "",
+                         f"| run | {CHOICE_COLUMNS} |", "|---|---|---|---|---|",
                          *agreement, ""]
         # a question is asked of every row with a run, in the table above (--only) or not
         with_runs = {row_name(label): args.runs_dir / task / row_name(label) for label, _ in grid
@@ -456,9 +459,8 @@ def runs_side_by_side(args) -> list[str]:
                  for d in dirs]
     return [render_markdown(report), "",
             f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "
-            "among the same options in the same states, and how often a Thought that names its move "
-            f"({THOUGHT_MOVE_WORDS}) is followed by the action to that place:", "",
-            "| run | expert's choice % [95%] | by chance % | Thought's move taken % |", "|---|---|---|---|",
+            f"among the same options in the same states, and {CHOICE_WORDS}:", "",
+            f"| run | {CHOICE_COLUMNS} |", "|---|---|---|---|---|",
             *agreement, ""]
 
 

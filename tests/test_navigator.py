@@ -90,7 +90,7 @@ def test_shortest_options_tie_equal_routes_and_prefer_moves():
 def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     """The expert's replayed answers are the expert's choice at every decision; the
     rule's are not always, and chance lies strictly between."""
-    from mapgpt_local.navigator.agreement import run_choices
+    from mapgpt_local.navigator.agreement import run_choices, thought_move
 
     rows = make_demo_data(tmp_path / "data", "--detour", "0", "--variants", "map", "--stop-after", "0")
     script = {}
@@ -106,6 +106,22 @@ def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     # the expert's Thought names each move it makes, and its action takes it
     assert sum(c.thought_moves for c in scored) > 21 and all(c.acted_on_thought == c.thought_moves for c in scored)
     assert 0 < sum(c.by_chance for c in scored) < sum(c.decisions for c in scored)
+    assert all(c.thought_expert == c.thought_moves for c in scored)
+    # the same Thoughts followed by another option's letter: the actions stop being the
+    # expert's, and the figure that scores the Thought alone does not move
+    swapped = 0
+    for log in (expert / "episodes").glob("*.json"):
+        record = json.loads(log.read_text())
+        for step in record["steps"]:
+            others = [o for o in step["options"] if o["label"] != step["action"]["label"] and o["kind"] != "stop"]
+            if others and thought_move(step["raw"]) is not None:
+                step["action"] = {**step["action"], "label": others[0]["label"], "text": others[0]["text"]}
+                swapped += 1
+        log.write_text(json.dumps(record))
+    rescored = run_choices(expert)
+    assert swapped > 21 and sum(c.expert for c in rescored) < sum(c.expert for c in scored)
+    assert sum(c.acted_on_thought for c in rescored) < sum(c.thought_moves for c in rescored)
+    assert [c.thought_expert for c in rescored] == [c.thought_expert for c in scored]
     by_rule = run_choices(rule)
     assert len(by_rule) == 21 and sum(c.expert for c in by_rule) < sum(c.decisions for c in by_rule)
     assert run_choices(tmp_path / "nothing-logged") == []
@@ -182,7 +198,7 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
-    assert f"| words | {share:.1f} [" in text and "Thought's move taken %" in text
+    assert f"| words | {share:.1f} [" in text and "| Thought's move taken % | Thought's move the expert's % |" in text
     for bad in ("words=", "=x"):  # NAME=PATH is checked by the one parser every mode shares
         done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", bad],
                               capture_output=True, text=True, timeout=120)

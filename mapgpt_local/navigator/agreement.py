@@ -30,6 +30,7 @@ class EpisodeChoices:
     by_chance: float  # what a uniformly random pick among the same options gets on average
     thought_moves: int = 0  # decisions whose Thought names the place it moves to ("So I ... to Place N")
     acted_on_thought: int = 0  # of those, decisions whose action leads to that very place
+    thought_expert: int = 0  # of those, decisions whose Thought names an option as short to the goal as the expert's
 
 
 # how the expert's Thought, and so a trained navigator's, names the move it decides on
@@ -73,7 +74,7 @@ def run_choices(run_dir: Path) -> list[EpisodeChoices]:
             raise DataError(f"{run_dir}: episode {pred['instr_id']} is not in {config['dataset']} {config['split']}")
         graph, goal = data.graphs[pred["scan"]], goals[pred["instr_id"]]
         expert, chance, steps = 0, 0.0, json.loads(record_path.read_text())["steps"]
-        named = acted = 0
+        named = acted = thought_right = 0
         for step in steps:
             options = [OfferedOption(o["label"], o["kind"], o["text"], o.get("place"), o.get("viewpoint"))
                        for o in step["options"]]
@@ -84,5 +85,7 @@ def run_choices(run_dir: Path) -> list[EpisodeChoices]:
             if place is not None:
                 named += 1
                 acted += option_place(step["action"]["text"]) == place
-        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted))
+                # what an action tied to the Thought would have scored in this same state
+                thought_right += any(o.label in right for o in options if option_place(o.text) == place)
+        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted, thought_right))
     return out
