@@ -6,8 +6,10 @@ Makes demo training data (unless ``--data`` names a make-data folder), loads the
 default Gemma 3 270M from its GGUF into transformers once, then for each precision
 attaches a fresh LoRA (seed 0) and times ``--steps`` optimizer steps of ``--batch``
 rows, as ``mapgpt-local train`` runs them (shared prefix cached, output layer at
-the answer tokens only). Prints a line per precision, then one JSON line. Run it
-alone: other processes on the cores change the figures.
+the answer tokens only). Prints a line per precision, then one JSON line, which
+says whether this CPU has native bfloat16 (what ``train --precision auto`` reads;
+without it a bfloat16 step is emulated, about a hundred times slower: time it with
+``--steps 1``). Run it alone: other processes on the cores change the figures.
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ def main() -> int:
     from mapgpt_local.llm import hf
     from mapgpt_local.llm.registry import ModelRegistry
     from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.precision import cpu_flags, native_bfloat16
     from mapgpt_local.navigator.settings import TrainSettings
     from mapgpt_local.navigator.adapter import attach_lora
     from mapgpt_local.navigator.samples import batch_rows, encode, load_rows
@@ -55,6 +58,7 @@ def main() -> int:
         load_seconds = time.monotonic() - started
         samples = encode(load_rows(data / "train.jsonl", args.variant), engine)
     figures = {"load_seconds": round(load_seconds, 1), "threads": torch.get_num_threads(), "batch": args.batch,
+               "native_bfloat16": native_bfloat16(cpu_flags()),
                "prompt_tokens_mean": round(sum(len(s.prompt) for s in samples) / len(samples), 1),
                "answer_tokens_mean": round(sum(len(s.target) for s in samples) / len(samples), 1)}
     for precision in args.precisions.split(","):

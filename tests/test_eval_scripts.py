@@ -90,7 +90,7 @@ def test_bench_train():
     require("torch", "transformers", "peft", "gguf", extra="train")
     figures = last_json(script("bench_train.py", "--steps", "1", "--batch", "1", "--precisions", "float32",
                                "--threads", "2"))
-    assert figures["float32"]["samples_per_hour"] > 0
+    assert figures["float32"]["samples_per_hour"] > 0 and isinstance(figures["native_bfloat16"], bool)
 
 
 @pytest.mark.llama

@@ -487,6 +487,31 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g1, g5))
 
 
+def test_precision_auto_reads_the_cpu_flags_and_keeps_a_resumed_runs(tmp_path):
+    from mapgpt_local.navigator.precision import choose_precision, cpu_flags
+
+    x86 = tmp_path / "x86"
+    x86.write_text("processor\t: 0\nflags\t\t: fpu sse2 avx avx2 fma f16c\n\nprocessor\t: 1\n"
+                   "flags\t\t: fpu sse2 avx avx2 fma f16c avx512f avx512_bf16\n")
+    arm = tmp_path / "arm"
+    arm.write_text("processor\t: 0\nFeatures\t: fp asimd sve bf16 i8mm\n")
+    assert {"avx2", "avx512_bf16"} <= cpu_flags(x86) and "bf16" in cpu_flags(arm)
+    assert cpu_flags(tmp_path / "missing") == frozenset()
+    avx2 = {"avx", "avx2", "fma", "avx512f"}
+    assert choose_precision("auto", avx2) == ("float32", None)
+    assert choose_precision("auto", cpu_flags(x86)) == ("bfloat16", None)
+    assert choose_precision("auto", cpu_flags(arm)) == ("bfloat16", None)
+    assert choose_precision("auto", cpu_flags(tmp_path / "missing")) == ("float32", None)
+    assert choose_precision("auto", cpu_flags(x86), recorded="float32") == ("float32", None)
+    kept, warning = choose_precision("auto", avx2, recorded="bfloat16")
+    assert kept == "bfloat16" and "resumed" in warning and "avx512_bf16" in warning
+    forced, warning = choose_precision("bfloat16", avx2)
+    assert forced == "bfloat16" and "--precision bfloat16" in warning
+    assert choose_precision("float32", cpu_flags(x86)) == ("float32", None)
+    with pytest.raises(ValueError, match="float16"):
+        choose_precision("float16", avx2)
+
+
 def _train(model_dir, data, out, *extra):
     return cli("train", "--model", model_dir, "--data", data, "--output", out, "--batch", "2",
                "--checkpoint-every", "2", "--quiet", "--threads", "1", *extra)
@@ -507,6 +532,9 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
     assert (out / "loss.png").stat().st_size > 1000
     meta = json.loads((out / "adapter" / "training.json").read_text())
     assert meta["settings"]["steps"] == 12 and meta["code"]["version"]
+    from mapgpt_local.navigator.precision import choose_precision, cpu_flags
+
+    assert meta["settings"]["precision"] == choose_precision("auto", cpu_flags())[0]
     assert [p["piece"] for p in meta["pieces_code"]] == [1] and meta["pieces_code"][0]["from_step"] == 0
     assert _train(model_dir, data, out, "--steps", "12", "--max-rows", "3") == 2  # other settings: refused
 
@@ -514,10 +542,10 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
 def test_stopped_and_resumed_training_ends_with_the_same_adapter(tiny, tmp_path):
     model_dir, data = tiny
     whole, pieces = tmp_path / "whole", tmp_path / "pieces"
-    assert _train(model_dir, data, whole, "--steps", "6") == 0
-    assert _train(model_dir, data, pieces, "--steps", "6", "--stop-at", "3") == 0
+    assert _train(model_dir, data, whole, "--steps", "6", "--precision", "float32") == 0
+    assert _train(model_dir, data, pieces, "--steps", "6", "--stop-at", "3", "--precision", "float32") == 0
     assert not (pieces / "adapter").exists()
-    assert _train(model_dir, data, pieces, "--steps", "6") == 0
+    assert _train(model_dir, data, pieces, "--steps", "6") == 0  # --precision auto keeps the recorded float32
     a, b = _adapter(whole), _adapter(pieces)
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
     assert json.loads((pieces / "train.json").read_text())["pieces"] == 2

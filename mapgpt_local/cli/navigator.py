@@ -46,9 +46,10 @@ def add_commands(sub) -> dict:
     tr.add_argument("--lr", type=bounded(float, 1e-7, 1.0), default=2e-4)
     tr.add_argument("--rank", type=POSITIVE, default=8, help="LoRA rank")
     tr.add_argument("--alpha", type=POSITIVE, default=16, help="LoRA alpha (scale alpha/rank)")
-    tr.add_argument("--precision", default="bfloat16", choices=["float32", "bfloat16"],
-                    help="bfloat16: CPU autocast (the default: it trains as float32 does, faster; "
-                         "eval/results/training_precision.md)")
+    tr.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
+                    help="bfloat16: CPU autocast (it trains as float32 does, faster where the CPU has native "
+                         "bfloat16; eval/results/training_precision.md); auto (the default): bfloat16 on such a "
+                         "CPU, else float32; a resumed run keeps the precision it recorded")
     tr.add_argument("--max-rows", type=POSITIVE, default=None, help="train on the first N rows (by id) only")
     tr.add_argument("--decision-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
                     help="loss weight of the tokens that make the choice (the chosen place's number, the action "
@@ -125,7 +126,8 @@ def cmd_make_data(args) -> int:
 def cmd_train(args) -> int:
     from ..llm import hf
     from ..llm.registry import ModelRegistry
-    from ..navigator.settings import check_settings, settings_for
+    from ..navigator.precision import choose_precision, cpu_flags
+    from ..navigator.settings import check_settings, recorded_settings, settings_for
     from ..navigator.train import set_threads, train
 
     spec = ModelRegistry.load().resolve_base(args.model, backend="transformers")
@@ -138,9 +140,13 @@ def cmd_train(args) -> int:
     heldout = data[0].parent / "heldout.jsonl"
     heldout = heldout if heldout.is_file() and heldout.stat().st_size and args.val_rows else None
     path = spec.locate()
+    recorded = recorded_settings(args.output)["precision"] if (args.output / "settings.json").is_file() else None
+    precision, warning = choose_precision(args.precision, cpu_flags(), recorded)
+    if warning:
+        print(f"warning: {warning}", file=sys.stderr)
     settings = settings_for(data, path, init_adapter=args.init_adapter, variant=args.variant,
                                      seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr,
-                                     rank=args.rank, alpha=args.alpha, precision=args.precision,
+                                     rank=args.rank, alpha=args.alpha, precision=precision,
                                      max_rows=args.max_rows, decision_weight=args.decision_weight)
     check_settings(args.output, settings)  # a mismatch is refused before the model loads
     set_threads(args.threads)
