@@ -545,10 +545,17 @@ def test_stopped_and_resumed_training_ends_with_the_same_adapter(tiny, tmp_path)
     assert _train(model_dir, data, whole, "--steps", "6", "--precision", "float32") == 0
     assert _train(model_dir, data, pieces, "--steps", "6", "--stop-at", "3", "--precision", "float32") == 0
     assert not (pieces / "adapter").exists()
-    assert _train(model_dir, data, pieces, "--steps", "6") == 0  # --precision auto keeps the recorded float32
+    import shutil
+
+    moved = tmp_path / "elsewhere" / "data"  # the same files in another folder: the run resumes from there
+    shutil.copytree(data, moved)
+    assert _train(model_dir, moved, pieces, "--steps", "6") == 0  # --precision auto keeps the recorded float32
     a, b = _adapter(whole), _adapter(pieces)
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
     assert json.loads((pieces / "train.json").read_text())["pieces"] == 2
+    rows = (moved / "train.jsonl").read_text().splitlines()
+    (moved / "train.jsonl").write_text("\n".join(rows[1:]) + "\n")
+    assert _train(model_dir, moved, pieces, "--steps", "6") == 2  # other rows under the same name: refused
 
 
 def test_killed_training_resumes_to_the_same_adapter(tiny, tmp_path):

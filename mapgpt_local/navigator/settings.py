@@ -37,6 +37,9 @@ class TrainSettings:
 
 
 REQUIRED_SETTINGS = ("data", "data_sha256", "model", "model_sha256")
+# where the files were when the run started: their digests say what they are, so a
+# run resumes from another checkout or data folder holding the same files
+LOCATION_SETTINGS = ("data", "model", "init_adapter")
 
 
 def recorded_settings(folder: Path) -> dict:
@@ -53,7 +56,8 @@ def check_settings(output: Path, settings: TrainSettings) -> None:
     mine = json.loads(json.dumps(asdict(settings)))
     if (output / "settings.json").is_file():
         theirs = recorded_settings(output)
-        diff = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+        diff = sorted(k for k in set(mine) | set(theirs)
+                      if k not in LOCATION_SETTINGS and mine.get(k) != theirs.get(k))
         if diff:
             raise MapGPTError(f"{output} holds a training run with other settings ({', '.join(diff)}): "
                               "use another --output, or the same settings to resume it")
