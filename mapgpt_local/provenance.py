@@ -12,6 +12,12 @@ from . import __version__
 
 _SOURCE = Path(__file__).resolve().parent
 
+# the folder where kept runs and trainings write their results: what a run writes
+# there while it runs (its episodes, a training's checkpoint) is output, not code,
+# so it neither marks the code as changed nor goes into a training's patch
+RESULTS = "eval/results"
+_CODE_PATHS = (":(top)", f":(top,exclude){RESULTS}")
+
 
 @functools.lru_cache(maxsize=1)
 def code_version() -> dict:
@@ -25,7 +31,7 @@ def code_version() -> dict:
         return done.stdout.strip() if done.returncode == 0 else None
 
     commit = git("rev-parse", "--short=12", "HEAD")
-    changes = git("status", "--porcelain", "--untracked-files=no") if commit else None
+    changes = git("status", "--porcelain", "--untracked-files=no", "--", *_CODE_PATHS) if commit else None
     return {"version": __version__, "commit": commit, "dirty": bool(changes) if changes is not None else None}
 
 
@@ -42,8 +48,9 @@ _SOURCE_FOLDERS = ("mapgpt_local", "prompts", "grammars")
 
 def code_changes(root: Path | None = None) -> str:
     """The checkout's uncommitted changes to the code, as one patch against its
-    commit: tracked files' changes, and untracked files of the package, prompts
-    and grammars as new files. Empty for a clean checkout or outside git."""
+    commit: tracked files' changes outside the results folder, and untracked files
+    of the package, prompts and grammars as new files. Empty for a clean checkout or
+    outside git."""
     root = root or _SOURCE.parent
 
     def git(*args: str) -> str:
@@ -56,7 +63,7 @@ def code_changes(root: Path | None = None) -> str:
 
     if not git("rev-parse", "HEAD"):
         return ""
-    patch = git("diff", "--binary", "HEAD", "--")
+    patch = git("diff", "--binary", "HEAD", "--", *_CODE_PATHS)
     for name in git("ls-files", "--others", "--exclude-standard", "--", *_SOURCE_FOLDERS).splitlines():
         patch += git("diff", "--binary", "--no-index", "--", "/dev/null", name)
     return patch

@@ -18,6 +18,8 @@ def checkout(tmp_path):
     (root / "mapgpt_local").mkdir(parents=True)
     (root / "mapgpt_local" / "a.py").write_text("x = 1\n")
     (root / "notes.txt").write_text("not code\n")
+    (root / "eval" / "results" / "run").mkdir(parents=True)
+    (root / "eval" / "results" / "run" / "preds.jsonl").write_text("{}\n")
     git(root, "init", "-q")
     git(root, "-c", "user.name=t", "-c", "user.email=t@t", "add", ".")
     git(root, "-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "first")
@@ -52,3 +54,13 @@ def test_record_code_writes_the_patch_beside_the_record(tmp_path, monkeypatch):
     monkeypatch.setattr(provenance, "code_changes", lambda root=None: "")
     clean = provenance.record_code(tmp_path / "clean")
     assert clean["dirty"] is False and "diff" not in clean and not (tmp_path / "clean").exists()
+
+
+def test_what_runs_write_into_the_results_folder_is_not_a_code_change(checkout):
+    # a kept run's episodes or a training's checkpoint change while it runs: a
+    # piece resumed beside them runs the committed code, and its patch stays small
+    (checkout / "eval" / "results" / "run" / "preds.jsonl").write_text('{"episode": 2}\n')
+    assert provenance.code_changes(checkout) == ""
+    (checkout / "notes.txt").write_text("edited\n")
+    patch = provenance.code_changes(checkout)
+    assert "notes.txt" in patch and "preds.jsonl" not in patch
