@@ -807,8 +807,9 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
     base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
     data, trained = tmp_path / "nav-data", tmp_path / "nav-run"
     make_demo_data(data, "--limit", "2", "--variants", "map")
+    # an explicit precision: `auto` depends on the CPU, and the record must name what ran
     assert cli("train", "--model", base, "--data", data, "--output", trained, "--steps", "2", "--batch", "2",
-               "--checkpoint-every", "1", "--quiet", "--threads", "1") == 0
+               "--checkpoint-every", "1", "--quiet", "--threads", "1", "--precision", "float32") == 0
     models = tmp_path / "models"
     models.mkdir()
     entries = [{"name": "nav", "backend": "llama-cpp"}, {"name": "nav-hf", "backend": "transformers"},
@@ -825,7 +826,7 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
                "--output", tmp_path / "direct.gguf") == 0
     assert file_digest(shipped / "adapter.gguf") == record["adapter_gguf_sha256"] == file_digest(tmp_path / "direct.gguf")
     assert record["train_command"] == ("mapgpt-local train --data nav-data --output nav-run --steps 2 --batch 2 "
-                                       "--lr 0.0002 --rank 8 --alpha 16 --variant map --seed 0 --precision bfloat16")
+                                       "--lr 0.0002 --rank 8 --alpha 16 --variant map --seed 0 --precision float32")
     assert record["data_command"].startswith("mapgpt-local make-data --dataset ")
     assert record["data_command"].endswith("--variants map --holdout-scans 0 --output nav-data")
     history = json.loads((trained / "checkpoint" / "history.json").read_text())
