@@ -179,8 +179,11 @@ def test_the_registry_captions_navigator_names_its_observations():
     from mapgpt_local.llm.registry import ModelRegistry
 
     registry = ModelRegistry.load()
-    for name in ("gemma3-270m-nav-captions", "gemma3-270m-nav-captions-hf"):
+    for name in ("gemma3-270m-nav-captions", "gemma3-270m-nav-captions-hf",
+                 "gemma3-270m-nav-captions-nomap", "gemma3-270m-nav-captions-nomap-hf"):
         spec = registry.models[name]
+        variant = "no-map" if "nomap" in name else "map"
+        assert f"--variant {variant} " in spec.training["train_command"], name
         observations = spec.training["observations"]
         assert observations["release"] == "navgpt" and observations["text"] == "elevation"
         adapter = spec.lora_path()
