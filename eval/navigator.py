@@ -302,7 +302,7 @@ def curve(args) -> list[str]:
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(m: dict, run_dir: Path) -> str:
-        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir))}"
+        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir, args.data_dir))}"
 
     def fmt(value, digits=3):
         return "" if value is None else f"{value:.{digits}f}"
@@ -421,7 +421,7 @@ def compare(args) -> list[str]:
         common = set(report.common)
         agreement = []
         for row in report.rows:
-            choices = [c for c in run_choices(Path(row["path"])) if c.instr_id in common]
+            choices = [c for c in run_choices(Path(row["path"]), args.data_dir) if c.instr_id in common]
             if choices:  # random logs no decisions
                 agreement.append(f"| {row['run']} | {choice_cells(choices)} |")
         if agreement:
@@ -455,7 +455,7 @@ def runs_side_by_side(args) -> list[str]:
     for row in report.rows:
         row["run"] = names.get(str(Path(row["path"])), row["run"])
     common = set(report.common)
-    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d) if c.instr_id in common])} |"
+    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d, args.data_dir) if c.instr_id in common])} |"
                  for d in dirs]
     return [render_markdown(report), "",
             f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "

@@ -125,6 +125,13 @@ def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     by_rule = run_choices(rule)
     assert len(by_rule) == 21 and sum(c.expert for c in by_rule) < sum(c.decisions for c in by_rule)
     assert run_choices(tmp_path / "nothing-logged") == []
+    # a data directory given is the one read, and checked against the run's digests
+    from mapgpt_local.data.datasets import default_data_dir
+    from mapgpt_local.errors import DataError
+
+    assert run_choices(rule, default_data_dir()) == by_rule
+    with pytest.raises(DataError, match="data/connectivity does not exist"):
+        run_choices(rule, tmp_path / "data")  # make-data's folder, not a data directory
 
 
 def test_the_move_a_thought_names_is_read_as_the_expert_writes_it():

@@ -55,14 +55,16 @@ def expert_labels(graph: NavGraph, goal: str, here: str, options: Sequence[Offer
     return frozenset(o.label for o in shortest_options(graph, here, goal, options))
 
 
-def run_choices(run_dir: Path) -> list[EpisodeChoices]:
+def run_choices(run_dir: Path, data_dir: Path | None = None) -> list[EpisodeChoices]:
     """Every finished episode of a run (``preds.jsonl`` order) scored decision by
-    decision; empty for an agent that logs no decisions (random)."""
+    decision; empty for an agent that logs no decisions (random). ``data_dir``: where
+    the run's data is on this machine (checked against the run's digests), when the
+    path it recorded does not lead there."""
     run_dir = Path(run_dir)
     if not (run_dir / "episodes").is_dir():
         return []
     config = read_config(run_dir)
-    data = run_data(run_dir)
+    data = run_data(run_dir, data_dir)
     goals = {e.id: e.goal for e in load_episodes(data, config["dataset"], config["split"])}
     out = []
     for line in (run_dir / "preds.jsonl").read_text().splitlines():
