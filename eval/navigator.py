@@ -302,7 +302,7 @@ def curve(args) -> list[str]:
             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(m: dict, run_dir: Path) -> str:
-        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir, args.data_dir))}"
+        return f"{m['sr']:.1f} | {m['osr']:.1f} | {m['spl']:.1f} | {m['ne']:.2f} | {choice_cells(run_choices(run_dir, args.runs_data_dir))}"
 
     def fmt(value, digits=3):
         return "" if value is None else f"{value:.{digits}f}"
@@ -421,7 +421,7 @@ def compare(args) -> list[str]:
         common = set(report.common)
         agreement = []
         for row in report.rows:
-            choices = [c for c in run_choices(Path(row["path"]), args.data_dir) if c.instr_id in common]
+            choices = [c for c in run_choices(Path(row["path"]), args.runs_data_dir) if c.instr_id in common]
             if choices:  # random logs no decisions
                 agreement.append(f"| {row['run']} | {choice_cells(choices)} |")
         if agreement:
@@ -455,7 +455,7 @@ def runs_side_by_side(args) -> list[str]:
     for row in report.rows:
         row["run"] = names.get(str(Path(row["path"])), row["run"])
     common = set(report.common)
-    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d, args.data_dir) if c.instr_id in common])} |"
+    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d, args.runs_data_dir) if c.instr_id in common])} |"
                  for d in dirs]
     return [render_markdown(report), "",
             f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "
@@ -511,7 +511,9 @@ def trainings(args) -> list[str]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=["curve", "compare", "states", "training", "runs"])
-    parser.add_argument("--data-dir", type=Path, default=Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data")))
+    parser.add_argument("--data-dir", type=Path, default=None,
+                        help="the data the rows run on, and where the tables read the runs' data (default: "
+                             "$MAPGPT_DATA, else ../shared/vln-data; the tables then find each run's own)")
     parser.add_argument("--train", type=Path, help="curve: the training run's folder")
     parser.add_argument("--steps", default=None, help="curve: only these snapshot steps (comma-joined)")
     parser.add_argument("--episodes", type=int, default=50)
@@ -547,6 +549,10 @@ def main() -> int:
     extra = argv[argv.index("--") + 1:] if "--" in argv else []
     args = parser.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     args.extra = extra  # run flags after --
+    # a data directory given is where every table reads its runs' data (checked against
+    # their digests); left out, each run's is found from what it recorded
+    args.runs_data_dir = args.data_dir
+    args.data_dir = args.data_dir or Path(os.environ.get("MAPGPT_DATA", ROOT.parent / "shared" / "vln-data"))
     started = time.time()
     if args.mode == "curve":
         if not args.train:
