@@ -455,13 +455,21 @@ def runs_side_by_side(args) -> list[str]:
     for row in report.rows:
         row["run"] = names.get(str(Path(row["path"])), row["run"])
     common = set(report.common)
-    agreement = [f"| {names[str(d)]} | {choice_cells([c for c in run_choices(d, args.runs_data_dir) if c.instr_id in common])} |"
-                 for d in dirs]
-    return [render_markdown(report), "",
-            f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random pick "
-            f"among the same options in the same states, and {CHOICE_WORDS}:", "",
-            f"| run | {CHOICE_COLUMNS} |", "|---|---|---|---|---|",
-            *agreement, ""]
+    agreement, unlogged = [], []
+    for d in dirs:
+        choices = [c for c in run_choices(d, args.runs_data_dir) if c.instr_id in common]
+        if choices:
+            agreement.append(f"| {names[str(d)]} | {choice_cells(choices)} |")
+        else:  # a random walk or the oracle keeps no step records
+            unlogged.append(names[str(d)])
+    sections = [render_markdown(report), ""]
+    if agreement:
+        sections += [f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random "
+                     f"pick among the same options in the same states, and {CHOICE_WORDS}:", "",
+                     f"| run | {CHOICE_COLUMNS} |", "|---|---|---|---|---|", *agreement, ""]
+    if unlogged:
+        sections += [f"Not in the decisions table (no step records to score): {', '.join(unlogged)}.", ""]
+    return sections
 
 
 def trainings(args) -> list[str]:

@@ -206,6 +206,8 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
     assert f"| words | {share:.1f} [" in text and "| Thought's move taken % | Thought's move the expert's % |" in text
+    assert "\n| walk |  |" not in text  # a random walk logs no decisions: named, not a blank row
+    assert "Not in the decisions table (no step records to score): walk." in text
     for bad in ("words=", "=x"):  # NAME=PATH is checked by the one parser every mode shares
         done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", bad],
                               capture_output=True, text=True, timeout=120)
