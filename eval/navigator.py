@@ -49,8 +49,8 @@ from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.navigator.agreement import option_place, run_choices, thought_move  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
-from mapgpt_local.report import (bootstrap_interval, build_report, difference_cell, render_markdown,  # noqa: E402
-                                 resample_indices)
+from mapgpt_local.report import (DIFFERENCE_HEADER, DIFFERENCE_KEYS, bootstrap_interval, build_report,  # noqa: E402
+                                 difference_cell, render_markdown, resample_indices)
 from mapgpt_local.rundir import PREDS, has_episodes  # noqa: E402
 
 
@@ -383,13 +383,14 @@ def question_rows(dirs: dict[str, Path], samples: int = 2000, seed: int = 0) -> 
         if first not in dirs or second not in dirs:
             continue
         report = build_report([dirs[second], dirs[first]], samples=samples, seed=seed)
-        cells = " | ".join(difference_cell(report.rows[1], k) for k in ("sr", "osr", "spl"))
+        cells = " | ".join(difference_cell(report.rows[1], k) for k in DIFFERENCE_KEYS)
         lines.append(f"| {question} | {first} − {second} | {len(report.common)} | {cells} |")
     if not lines:
         return []
     return ["Each question on the episodes its two rows have both finished (paired per episode; 95% bootstrap "
             f"interval, {samples} resamples, seed {seed}; * when it excludes 0):", "",
-            "| question | difference | episodes | ΔSR | ΔOSR | ΔSPL |", "|---|---|---|---|---|---|", *lines, ""]
+            f"| question | difference | episodes | {DIFFERENCE_HEADER} |", "|---|---|---|" + "---|" * len(DIFFERENCE_KEYS),
+            *lines, ""]
 
 
 def compare(args) -> list[str]:

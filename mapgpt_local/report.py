@@ -26,12 +26,15 @@ from pathlib import Path
 import numpy as np
 
 from .errors import MapGPTError
-from .metrics import LABELS, aggregate
+from .metrics import LABELS, PERCENT_KEYS, aggregate
 from .provenance import describe
 from .rundir import dump_json
 from .runlog import EpisodeRow, RunLog, run_figures
 
-INTERVAL_KEYS = ("sr", "osr", "spl")
+INTERVAL_KEYS = ("ne", "osr", "sr", "spl", "ndtw")
+# the paired-difference columns, in the order the paper's tables are read
+DIFFERENCE_KEYS = ("sr", "osr", "spl", "ne", "ndtw")
+DIFFERENCE_HEADER = "ΔSR | ΔOSR | ΔSPL | ΔNE | ΔnDTW"
 SHOWN = ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate", "tokens_in_per_step",
          "tokens_out_per_step", "seconds_per_step", "parse_failures")
 # identity keys that say nothing a reader compares runs by
@@ -141,7 +144,8 @@ def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) ->
         metrics = aggregate(scored)
         row.update({k: metrics[k] for k in ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate")})
         row.update(agent_figures([run.rows[e] for e in common]))
-        values = {k: np.array([100.0 * float(s[k]) for s in scored]) for k in INTERVAL_KEYS}
+        values = {k: np.array([(100.0 if k in PERCENT_KEYS else 1.0) * float(s[k]) for s in scored])
+                  for k in INTERVAL_KEYS}
         for k in INTERVAL_KEYS:
             row[f"{k}_ci_low"], row[f"{k}_ci_high"] = bootstrap_interval(values[k], resamples)
         if i == 0:
@@ -172,7 +176,8 @@ def difference_cell(row: dict, key: str) -> str:
     """A row's paired difference in ``key`` with its interval, starred when it excludes 0."""
     low, high = row[f"{key}_diff_ci_low"], row[f"{key}_diff_ci_high"]
     star = "*" if low > 0 or high < 0 else ""
-    return f"{row[key + '_diff']:+.1f} [{low:+.1f}, {high:+.1f}]{star}"
+    d = 2 if key == "ne" else 1
+    return f"{row[key + '_diff']:+.{d}f} [{low:+.{d}f}, {high:+.{d}f}]{star}"
 
 
 def render_markdown(report: Report) -> str:
@@ -182,7 +187,8 @@ def render_markdown(report: Report) -> str:
         cells = [row["run"], *(_fmt(row[k]) for k in report.differing), str(row["n"])]
         for k in SHOWN:
             if k in INTERVAL_KEYS:
-                cells.append(f"{row[k]:.1f} [{row[k + '_ci_low']:.1f}, {row[k + '_ci_high']:.1f}]")
+                d = 2 if k == "ne" else 1
+                cells.append(f"{row[k]:.{d}f} [{row[k + '_ci_low']:.{d}f}, {row[k + '_ci_high']:.{d}f}]")
             else:
                 cells.append(_fmt(row[k], 2 if k in ("ne", "seconds_per_step") else 1))
         cells.append(row["code"])
@@ -190,9 +196,9 @@ def render_markdown(report: Report) -> str:
     if len(report.rows) > 1:
         base = report.rows[0]["run"]
         lines += ["", f"Paired differences against {base} (per episode; 95% interval; * when it excludes 0):", "",
-                  "| run | ΔSR | ΔOSR | ΔSPL |", "|---|---|---|---|"]
+                  f"| run | {DIFFERENCE_HEADER} |", "|---|" + "---|" * len(DIFFERENCE_KEYS)]
         for row in report.rows[1:]:
-            cells = [row["run"], *(difference_cell(row, k) for k in INTERVAL_KEYS)]
+            cells = [row["run"], *(difference_cell(row, k) for k in DIFFERENCE_KEYS)]
             lines.append("| " + " | ".join(cells) + " |")
     lines += [""] + [f"- {n}" for n in report.notes]
     return "\n".join(lines) + "\n"

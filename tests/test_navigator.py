@@ -269,7 +269,7 @@ def test_compare_asks_each_question_on_the_episodes_its_two_rows_share(tmp_path)
         expected = build_report([rows / other, rows / "trained-map"], samples=2000, seed=0).rows[1]
         cells = [c.strip() for c in lines[question].strip("|").split(" | ")]
         assert cells[1:3] == [f"trained-map − {other}", "3"]
-        assert cells[3:] == [difference_cell(expected, k) for k in ("sr", "osr", "spl")]
+        assert cells[3:] == [difference_cell(expected, k) for k in ("sr", "osr", "spl", "ne", "ndtw")]
         # first row minus second, by hand from the two runs' own per-episode scores
         sr = {name: {r["instr_id"]: 100.0 * float(r["scores"]["sr"]) for r in map(json.loads, (rows / name / "preds.jsonl").open())}
               for name in ("trained-map", other)}

@@ -81,6 +81,19 @@ def test_report_side_by_side_with_intervals_and_paired_differences(runs):
     assert build_report([runs["oracle"], runs["random"]], samples=1000, seed=0).rows == report.rows
 
 
+def test_ne_and_ndtw_carry_intervals_in_their_own_units(runs):
+    report = build_report([runs["oracle"], runs["random"]], samples=1000, seed=0)
+    oracle, random_ = report.rows
+    assert oracle["ne"] == 0 and (oracle["ne_ci_low"], oracle["ne_ci_high"]) == (0.0, 0.0)
+    assert random_["ne_ci_low"] < random_["ne"] < random_["ne_ci_high"]  # metres, not scaled as a rate
+    assert random_["ne_ci_high"] < 100 and random_["ndtw_ci_low"] < random_["ndtw"] <= random_["ndtw_ci_high"] <= 100
+    assert random_["ne_diff"] == pytest.approx(random_["ne"]) and random_["ne_diff_ci_low"] > 0
+    assert random_["ndtw_diff"] == pytest.approx(random_["ndtw"] - oracle["ndtw"]) and random_["ndtw_diff_ci_high"] < 0
+    text = render_markdown(report)
+    assert f"| {random_['ne']:.2f} [{random_['ne_ci_low']:.2f}, {random_['ne_ci_high']:.2f}] |" in text
+    assert "| run | ΔSR | ΔOSR | ΔSPL | ΔNE | ΔnDTW |" in text
+
+
 def test_runs_with_other_episodes_are_compared_on_the_common_ones(runs):
     report = build_report([runs["rule"], runs["nomap"]], samples=200)
     assert len(report.common) == 12 and all(r["n"] == 12 for r in report.rows)
