@@ -46,7 +46,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
-from mapgpt_local.navigator.agreement import option_place, run_choices, thought_move  # noqa: E402
+from mapgpt_local.llm.base import OfferedOption  # noqa: E402
+from mapgpt_local.navigator.agreement import run_choices, thought_labels  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (DIFFERENCE_HEADER, DIFFERENCE_KEYS, bootstrap_interval, build_report,  # noqa: E402
@@ -86,10 +87,10 @@ def run(args: list[str], run_dir: Path) -> dict:
     return metrics
 
 
-THOUGHT_MOVE_WORDS = "`So I ... to Place N`, as the expert's answers do"
+THOUGHT_MOVE_WORDS = "`So I ... to Place N`, without the map `So I <the option>`, as the expert's answers do"
 CHOICE_COLUMNS = "expert's choice % [95%] | by chance % | Thought's move taken % | Thought's move the expert's %"
-CHOICE_WORDS = (f"how often a Thought that names its move ({THOUGHT_MOVE_WORDS}) is followed by the action to "
-                "that place, and how often the place it names is the expert's choice (what an action tied to the "
+CHOICE_WORDS = (f"how often a Thought that names its move ({THOUGHT_MOVE_WORDS}) is followed by that "
+                "action, and how often the move it names is the expert's choice (what an action tied to the "
                 "Thought would have scored in the same states)")
 
 
@@ -143,28 +144,32 @@ def prompt_options(user: str) -> list[str]:
     return [line.strip() for line in user[head.end():].splitlines() if re.match(r"^\s*[A-Z]\. ", line)]
 
 
-def _option_places(user: str) -> dict[str, str | None]:
-    """The prompt's option letters (in order), each with the place it leads to."""
-    return {option.split(".", 1)[0]: option_place(option) for option in prompt_options(user)}
+def _prompt_offered(user: str) -> list[OfferedOption]:
+    """The prompt's options (in order) as a policy reads them."""
+    offered = []
+    for option in prompt_options(user):
+        label, text = (part.strip() for part in option.split(".", 1))
+        offered.append(OfferedOption(label, "stop" if text == "stop" else "move", text))
+    return offered
 
 
 def _option_labels(user: str) -> list[str]:
-    return list(_option_places(user))
+    return [o.label for o in _prompt_offered(user)]
 
 
 def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, int, int]:
-    """(answers whose Thought names its move's place as the expert's texts do, "... to
-    Place N": of those, how many name the expert's place, and how many give the letter
-    of the place they name)."""
+    """(answers whose Thought names its move as the expert's texts do, ``thought_labels``:
+    of those, how many name the expert's option, and how many give the letter of the
+    option they name)."""
     named = right = agree = 0
     for row, answer in zip(rows, answers):
-        places = _option_places(next(m["content"] for m in row["messages"] if m["role"] == "user"))
-        move = thought_move(answer["text"])
-        if move is None:
+        offered = _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
+        said = thought_labels(answer["text"], offered)
+        if said is None:
             continue
         named += 1
-        right += places.get(answer["expert"]) == move
-        agree += places.get(answer["chosen"]) == move
+        right += answer["expert"] in said
+        agree += answer["chosen"] in said
     return named, right, agree
 
 
@@ -256,9 +261,9 @@ def states(args) -> list[str]:
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
             f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label. The last "
-            "three columns read the answer's Thought where it names its move as the expert's texts do (`So I "
-            "... to Place N`): how often it does, how often that place is the expert's, and how often the "
-            "action letter is that place's (the model acting on what it wrote).", "", *table, ""]
+            f"three columns read the answer's Thought where it names its move ({THOUGHT_MOVE_WORDS}): how "
+            "often it does, how often that move is the expert's, and how often the action letter is that "
+            "move's (the model acting on what it wrote).", "", *table, ""]
 
 
 def export(snapshot: Path) -> Path:

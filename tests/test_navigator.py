@@ -145,6 +145,24 @@ def test_the_move_a_thought_names_is_read_as_the_expert_writes_it():
     assert option_place("stop") is None
 
 
+def test_the_options_a_thought_names_are_read_with_the_map_and_without():
+    from mapgpt_local.llm.base import OfferedOption
+    from mapgpt_local.navigator.agreement import thought_labels
+
+    mapped = [OfferedOption("A", "stop", "stop"), OfferedOption("B", "move", "turn left to Place 4: <a hallway>", 4),
+              OfferedOption("C", "move", "go forward to Place 7: <stairs>", 7)]
+    assert thought_labels("Thought: Next: 'go up'. So I go forward to Place 7.\nAction: B", mapped) == {"C"}
+    assert thought_labels("Thought: So I go forward to Place 9.\nAction: B", mapped) == frozenset()  # not offered
+    assert thought_labels("Thought: I am at the goal, so I stop here.\nAction: A", mapped) is None
+    plain = [OfferedOption("A", "stop", "stop"), OfferedOption("B", "move", "turn left to <a hallway with a door>"),
+             OfferedOption("C", "move", "turn right to <a caf\u00e9 with a \"stove\">")]
+    assert thought_labels("Thought: Next: 'walk out'. So I turn left to <a hallway with a door>.\nAction: C",
+                          plain) == {"B"}
+    # the expert writes the option's text in the characters its grammar admits
+    assert thought_labels("Thought: So I turn right to <a cafe with a 'stove'>.\nAction: C", plain) == {"C"}
+    assert thought_labels("Thought: So I turn left to <a hallway>.\nAction: B", plain) is None  # another text
+
+
 def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     """``compare --no-run`` starts nothing: the rows with runs are reported on the
     episodes all of them finished (a row still running shows its count), the rest are

@@ -19,7 +19,7 @@ from ..rundir import read_config, run_data
 from ..errors import DataError
 from ..llm.base import OfferedOption
 from ..sim.graph import NavGraph
-from .expert import shortest_options
+from .expert import plain_text, shortest_options
 
 
 @dataclass(frozen=True)
@@ -28,8 +28,8 @@ class EpisodeChoices:
     decisions: int
     expert: int  # decisions whose option is as short to the goal as the expert's
     by_chance: float  # what a uniformly random pick among the same options gets on average
-    thought_moves: int = 0  # decisions whose Thought names the place it moves to ("So I ... to Place N")
-    acted_on_thought: int = 0  # of those, decisions whose action leads to that very place
+    thought_moves: int = 0  # decisions whose Thought names the move it makes (``thought_labels``)
+    acted_on_thought: int = 0  # of those, decisions whose action is that move
     thought_expert: int = 0  # of those, decisions whose Thought names an option as short to the goal as the expert's
 
 
@@ -42,6 +42,18 @@ def thought_move(answer: str) -> str | None:
     """The place number an answer's Thought says it moves to, if it says so."""
     found = _THOUGHT_MOVE.search(answer)
     return found.group(1) if found else None
+
+
+def thought_labels(answer: str, options: Sequence[OfferedOption]) -> frozenset[str] | None:
+    """The options an answer's Thought says it moves to, as the expert's texts name a
+    move: ``So I ... to Place N`` with the map (the options to that place; none when
+    the place is not offered), ``So I <the option's text>`` without it. None when the
+    Thought names no move."""
+    place = thought_move(answer)
+    if place is not None:
+        return frozenset(o.label for o in options if option_place(o.text) == place)
+    named = frozenset(o.label for o in options if o.kind != "stop" and f"So I {plain_text(o.text)}" in answer)
+    return named or None
 
 
 def option_place(text: str) -> str | None:
@@ -83,11 +95,11 @@ def run_choices(run_dir: Path, data_dir: Path | None = None) -> list[EpisodeChoi
             right = expert_labels(graph, goal, step["viewpoint"], options)
             expert += step["action"]["label"] in right
             chance += len(right) / len(options)
-            place = thought_move(step.get("raw") or "")
-            if place is not None:
+            said = thought_labels(step.get("raw") or "", options)
+            if said is not None:
                 named += 1
-                acted += option_place(step["action"]["text"]) == place
+                acted += step["action"]["label"] in said
                 # what an action tied to the Thought would have scored in this same state
-                thought_right += any(o.label in right for o in options if option_place(o.text) == place)
+                thought_right += bool(said & right)
         out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted, thought_right))
     return out
