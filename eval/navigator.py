@@ -47,7 +47,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.llm.base import OfferedOption  # noqa: E402
-from mapgpt_local.navigator.agreement import run_choices, thought_labels  # noqa: E402
+from mapgpt_local.navigator.agreement import named_share, run_choices, thought_labels  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (DIFFERENCE_HEADER, DIFFERENCE_KEYS, bootstrap_interval, build_report,  # noqa: E402
@@ -88,10 +88,13 @@ def run(args: list[str], run_dir: Path) -> dict:
 
 
 THOUGHT_MOVE_WORDS = "`So I ... to Place N`, without the map `So I <the option>`, as the expert's answers do"
-CHOICE_COLUMNS = "expert's choice % [95%] | by chance % | Thought's move taken % | Thought's move the expert's %"
+CHOICE_COLUMNS = ("expert's choice % [95%] | by chance % | Thought's move taken % | "
+                  "Thought's move the expert's % (by chance)")
 CHOICE_WORDS = (f"how often a Thought that names its move ({THOUGHT_MOVE_WORDS}) is followed by that "
                 "action, and how often the move it names is the expert's choice (what an action tied to the "
-                "Thought would have scored in the same states)")
+                "Thought would have scored in the same states; where its words fit several options, as "
+                "neighbours in one view read alike without the map, the share of them that are; beside a "
+                "uniformly random move among the moves offered in those states)")
 
 
 def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
@@ -110,7 +113,8 @@ def choice_cells(choices: list, samples: int = 2000, seed: int = 0) -> str:
     low, high = np.percentile(100 * r[idx].sum(1) / np.maximum(m[idx].sum(1), 1), [2.5, 97.5])
     named = sum(c.thought_moves for c in choices)
     acted = f"{100 * sum(c.acted_on_thought for c in choices) / named:.1f} (of {named})" if named else "–"
-    right = f"{100 * sum(c.thought_expert for c in choices) / named:.1f}" if named else "–"
+    right = (f"{100 * sum(c.thought_expert for c in choices) / named:.1f} "
+             f"({100 * sum(c.thought_by_chance for c in choices) / named:.1f})") if named else "–"
     return f"{100 * r.sum() / m.sum():.1f} [{low:.1f}, {high:.1f}] | {100 * chance:.1f} | {acted} | {right}"
 
 
@@ -157,7 +161,7 @@ def _option_labels(user: str) -> list[str]:
     return [o.label for o in _prompt_offered(user)]
 
 
-def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, int, int]:
+def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, float, int]:
     """(answers whose Thought names its move as the expert's texts do, ``thought_labels``:
     of those, how many name the expert's option, and how many give the letter of the
     option they name)."""
@@ -168,7 +172,7 @@ def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, int, in
         if said is None:
             continue
         named += 1
-        right += answer["expert"] in said
+        right += named_share(said, frozenset({answer["expert"]}))
         agree += answer["chosen"] in said
     return named, right, agree
 

@@ -107,6 +107,7 @@ def test_expert_agreement_reads_a_runs_own_decisions(tmp_path):
     assert sum(c.thought_moves for c in scored) > 21 and all(c.acted_on_thought == c.thought_moves for c in scored)
     assert 0 < sum(c.by_chance for c in scored) < sum(c.decisions for c in scored)
     assert all(c.thought_expert == c.thought_moves for c in scored)
+    assert all(0 < c.thought_by_chance < c.thought_moves for c in scored if c.thought_moves)
     # the same Thoughts followed by another option's letter: the actions stop being the
     # expert's, and the figure that scores the Thought alone does not move
     swapped = 0
@@ -147,7 +148,7 @@ def test_the_move_a_thought_names_is_read_as_the_expert_writes_it():
 
 def test_the_options_a_thought_names_are_read_with_the_map_and_without():
     from mapgpt_local.llm.base import OfferedOption
-    from mapgpt_local.navigator.agreement import thought_labels
+    from mapgpt_local.navigator.agreement import named_share, thought_labels
 
     mapped = [OfferedOption("A", "stop", "stop"), OfferedOption("B", "move", "turn left to Place 4: <a hallway>", 4),
               OfferedOption("C", "move", "go forward to Place 7: <stairs>", 7)]
@@ -161,6 +162,8 @@ def test_the_options_a_thought_names_are_read_with_the_map_and_without():
     # the expert writes the option's text in the characters its grammar admits
     assert thought_labels("Thought: So I turn right to <a cafe with a 'stove'>.\nAction: C", plain) == {"C"}
     assert thought_labels("Thought: So I turn left to <a hallway>.\nAction: B", plain) is None  # another text
+    # two neighbours in one view read alike: the words name both, and are half right
+    assert named_share(frozenset("BC"), frozenset("B")) == 0.5 and named_share(frozenset(), frozenset("B")) == 0
 
 
 def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
@@ -223,7 +226,7 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
-    assert f"| words | {share:.1f} [" in text and "| Thought's move taken % | Thought's move the expert's % |" in text
+    assert f"| words | {share:.1f} [" in text and "| Thought's move taken % | Thought's move the expert's % (by chance) |" in text
     assert "\n| walk |  |" not in text  # a random walk logs no decisions: named, not a blank row
     assert "Not in the decisions table (no step records to score): walk." in text
     for bad in ("words=", "=x"):  # NAME=PATH is checked by the one parser every mode shares

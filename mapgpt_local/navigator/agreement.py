@@ -30,7 +30,11 @@ class EpisodeChoices:
     by_chance: float  # what a uniformly random pick among the same options gets on average
     thought_moves: int = 0  # decisions whose Thought names the move it makes (``thought_labels``)
     acted_on_thought: int = 0  # of those, decisions whose action is that move
-    thought_expert: int = 0  # of those, decisions whose Thought names an option as short to the goal as the expert's
+    # of those, the decisions whose Thought names an option as short to the goal as the
+    # expert's; a Thought whose words fit several options (without the map, neighbours in
+    # one view read alike) scores the share of them that are
+    thought_expert: float = 0.0
+    thought_by_chance: float = 0.0  # of those, what a uniformly random move among the moves offered scores
 
 
 # how the expert's Thought, and so a trained navigator's, names the move it decides on
@@ -54,6 +58,13 @@ def thought_labels(answer: str, options: Sequence[OfferedOption]) -> frozenset[s
         return frozenset(o.label for o in options if option_place(o.text) == place)
     named = frozenset(o.label for o in options if o.kind != "stop" and f"So I {plain_text(o.text)}" in answer)
     return named or None
+
+
+def named_share(said: frozenset[str], right: frozenset[str]) -> float:
+    """How much of a Thought's named move is right: the share of the options its words
+    fit that are as good as the expert's (without the map, neighbours in one view read
+    alike, and the words cannot tell them apart)."""
+    return len(said & right) / len(said) if said else 0.0
 
 
 def option_place(text: str) -> str | None:
@@ -88,7 +99,8 @@ def run_choices(run_dir: Path, data_dir: Path | None = None) -> list[EpisodeChoi
             raise DataError(f"{run_dir}: episode {pred['instr_id']} is not in {config['dataset']} {config['split']}")
         graph, goal = data.graphs[pred["scan"]], goals[pred["instr_id"]]
         expert, chance, steps = 0, 0.0, json.loads(record_path.read_text())["steps"]
-        named = acted = thought_right = 0
+        named = acted = 0
+        thought_right = thought_chance = 0.0
         for step in steps:
             options = [OfferedOption(o["label"], o["kind"], o["text"], o.get("place"), o.get("viewpoint"))
                        for o in step["options"]]
@@ -100,6 +112,9 @@ def run_choices(run_dir: Path, data_dir: Path | None = None) -> list[EpisodeChoi
                 named += 1
                 acted += step["action"]["label"] in said
                 # what an action tied to the Thought would have scored in this same state
-                thought_right += bool(said & right)
-        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted, thought_right))
+                thought_right += named_share(said, right)
+                moves = [o.label for o in options if o.kind != "stop"]
+                thought_chance += len(right.intersection(moves)) / len(moves)
+        out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted, thought_right,
+                                  thought_chance))
     return out
