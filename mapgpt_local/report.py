@@ -34,7 +34,9 @@ from .runlog import EpisodeRow, RunLog, run_figures
 INTERVAL_KEYS = ("ne", "osr", "sr", "spl", "ndtw")
 # the paired-difference columns, in the order the paper's tables are read
 DIFFERENCE_KEYS = ("sr", "osr", "spl", "ne", "ndtw")
-DIFFERENCE_HEADER = "ΔSR | ΔOSR | ΔSPL | ΔNE | ΔnDTW"
+DIFFERENCE_HEADER = " | ".join(f"Δ{LABELS[k]}" for k in DIFFERENCE_KEYS)
+# metres and seconds are read to the centimetre and centisecond; rates to a tenth of a point
+TWO_DIGIT_KEYS = ("ne", "seconds_per_step")
 SHOWN = ("ne", "osr", "sr", "spl", "ndtw", "backtrack_ratio", "correction_rate", "tokens_in_per_step",
          "tokens_out_per_step", "seconds_per_step", "parse_failures")
 # identity keys that say nothing a reader compares runs by
@@ -164,6 +166,10 @@ def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) ->
     return report
 
 
+def _digits(key: str) -> int:
+    return 2 if key in TWO_DIGIT_KEYS else 1
+
+
 def _fmt(value, digits: int = 1) -> str:
     if value is None:
         return "-"
@@ -176,7 +182,7 @@ def difference_cell(row: dict, key: str) -> str:
     """A row's paired difference in ``key`` with its interval, starred when it excludes 0."""
     low, high = row[f"{key}_diff_ci_low"], row[f"{key}_diff_ci_high"]
     star = "*" if low > 0 or high < 0 else ""
-    d = 2 if key == "ne" else 1
+    d = _digits(key)
     return f"{row[key + '_diff']:+.{d}f} [{low:+.{d}f}, {high:+.{d}f}]{star}"
 
 
@@ -187,10 +193,10 @@ def render_markdown(report: Report) -> str:
         cells = [row["run"], *(_fmt(row[k]) for k in report.differing), str(row["n"])]
         for k in SHOWN:
             if k in INTERVAL_KEYS:
-                d = 2 if k == "ne" else 1
+                d = _digits(k)
                 cells.append(f"{row[k]:.{d}f} [{row[k + '_ci_low']:.{d}f}, {row[k + '_ci_high']:.{d}f}]")
             else:
-                cells.append(_fmt(row[k], 2 if k in ("ne", "seconds_per_step") else 1))
+                cells.append(_fmt(row[k], _digits(k)))
         cells.append(row["code"])
         lines.append("| " + " | ".join(cells) + " |")
     if len(report.rows) > 1:

@@ -114,7 +114,7 @@ def run_choices(run_dir: Path, data_dir: Path | None = None) -> list[EpisodeChoi
                 # what an action tied to the Thought would have scored in this same state
                 thought_right += named_share(said, right)
                 moves = [o.label for o in options if o.kind != "stop"]
-                thought_chance += len(right.intersection(moves)) / len(moves)
+                thought_chance += len(right.intersection(moves)) / len(moves) if moves else 0.0
         out.append(EpisodeChoices(pred["instr_id"], len(steps), expert, chance, named, acted, thought_right,
                                   thought_chance))
     return out
