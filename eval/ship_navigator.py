@@ -46,6 +46,8 @@ def _make_data_command(made: dict, output: str) -> str:
         flags.append(f"--captions {made['captions']}")
     if made.get("objects", "auto") != "auto":
         flags.append(f"--objects {made['objects']}")
+    if made.get("expert_thought", "full") != "full":
+        flags.append(f"--expert-thought {made['expert_thought']}")
     flags.append(f"--output {output}")
     return "mapgpt-local make-data " + " ".join(flags)
 
@@ -114,7 +116,8 @@ def main() -> int:
         "data": [{"folder": f.name,
                   "make_data_settings": {k: d["settings"].get(k) for k in
                                          ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
-                                          "holdout_scans", "student", "beta", "lora", "options_layout", "system")},
+                                          "holdout_scans", "student", "beta", "lora", "options_layout", "system")}
+                                      | {"expert_thought": d["settings"].get("expert_thought", "full")},
                   "rows": d["rows"], "holdout_scans": d["holdout_scans"], "sha256": digest}
                  for d, f, digest in zip(summaries, folders, _as_list(settings["data_sha256"]))],
         "observations": summaries[0]["settings"].get("observations"),

@@ -60,6 +60,45 @@ def test_expert_labels_reproduce_the_shortest_path(tmp_path):
             assert metrics["spl"] == pytest.approx(want_spl)
 
 
+def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
+    """--expert-thought short: the same states, actions, distances and plans, a Thought
+    without the account of what is done that still names the move, and summary.json
+    records the style."""
+    from mapgpt_local.cli import build_parser
+    from mapgpt_local.navigator.agreement import thought_move
+    from mapgpt_local.navigator.expert import THOUGHT_STYLES
+
+    full = make_demo_data(tmp_path / "full", "--variants", "map")
+    short = make_demo_data(tmp_path / "short", "--variants", "map", "--expert-thought", "short")
+    assert len(full) == len(short) > 21
+    n_moves = 0
+    for f, s in zip(full, short):
+        assert (f["id"], f["messages"], f["executed"]) == (s["id"], s["messages"], s["executed"])
+        fa, sa = parse_answer(f["target"], list(f["labels"])), parse_answer(s["target"], list(s["labels"]))
+        assert (fa.action, fa.distance, fa.planning) == (sa.action, sa.distance, sa.planning)
+        assert len(sa.thought) < len(fa.thought) and fa.thought.endswith(sa.thought)
+        assert "Done so far" not in sa.thought and "just started" not in sa.thought
+        if thought_move(f["target"]) is not None:
+            n_moves += 1
+            assert thought_move(s["target"]) == thought_move(f["target"])
+    assert n_moves > 21
+    summary = json.loads((tmp_path / "short" / "summary.json").read_text())
+    assert summary["settings"]["expert_thought"] == "short"
+    choices = next(a.choices for a in _subparser(build_parser(), "make-data")._actions
+                   if a.dest == "expert_thought")
+    assert tuple(choices) == THOUGHT_STYLES
+    with pytest.raises(ValueError, match="thought_style"):
+        from mapgpt_local.navigator.expert import expert_answer
+        expert_answer(None, None, "", [], thought_style="long")
+
+
+def _subparser(parser, name):
+    import argparse
+
+    action = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+    return action.choices[name]
+
+
 def test_shortest_options_tie_equal_routes_and_prefer_moves():
     """A diamond: from h, a and b both lead to the goal g in 2 m (b's route off by float
     noise), c is longer. Both ties are the expert's; the pick is the move before the
@@ -836,7 +875,7 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
 
     base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
     data, trained = tmp_path / "nav-data", tmp_path / "nav-run"
-    make_demo_data(data, "--limit", "2", "--variants", "map")
+    make_demo_data(data, "--limit", "2", "--variants", "map", "--expert-thought", "short")
     # an explicit precision: `auto` depends on the CPU, and the record must name what ran
     assert cli("train", "--model", base, "--data", data, "--output", trained, "--steps", "2", "--batch", "2",
                "--checkpoint-every", "1", "--quiet", "--threads", "1", "--precision", "float32") == 0
@@ -858,7 +897,8 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
     assert record["train_command"] == ("mapgpt-local train --data nav-data --output nav-run --steps 2 --batch 2 "
                                        "--lr 0.0002 --rank 8 --alpha 16 --variant map --seed 0 --precision float32")
     assert record["data_command"].startswith("mapgpt-local make-data --dataset ")
-    assert record["data_command"].endswith("--variants map --holdout-scans 0 --output nav-data")
+    assert record["data_command"].endswith("--variants map --holdout-scans 0 --expert-thought short --output nav-data")
+    assert record["data"][0]["make_data_settings"]["expert_thought"] == "short"
     history = json.loads((trained / "checkpoint" / "history.json").read_text())
     assert (record["steps"], record["samples"]) == (2, 4)
     assert record["last_loss"] == history["steps"][-1]["loss"] and record["first_loss"] == history["steps"][0]["loss"]

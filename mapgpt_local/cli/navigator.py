@@ -26,6 +26,10 @@ def add_commands(sub) -> dict:
     make.add_argument("--beta", type=bounded(float, 0.0, 1.0), default=0.5, help="with --student: the chance the expert acts")
     make.add_argument("--holdout-scans", type=bounded(int, 0), default=0,
                       help="K seeded scans whose states go to heldout.jsonl (validation) instead of train.jsonl")
+    # the styles of navigator.expert.THOUGHT_STYLES, spelt out so the CLI starts without the graph code
+    make.add_argument("--expert-thought", choices=("full", "short"), default="full",
+                      help="the expert's Thought: full (what is done, what comes next, the move) or short "
+                           "(what comes next and the move)")
     make.add_argument("--max-actions", type=POSITIVE, default=15)
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     add_agent_args(make.add_argument_group("MapGPT agent (as run; the backend's model sizes the prompts)"))
@@ -97,8 +101,8 @@ def cmd_make_data(args) -> int:
     def teacher():
         return TeacherBackend(data.graphs, by_id, sizer, response_format=args.response_format,
                               thought_chars=args.thought_chars, planning_chars=args.planning_chars,
-                              detour=args.detour, student=sizer if args.student else None, beta=args.beta,
-                              seed=args.seed)
+                              thought_style=args.expert_thought, detour=args.detour,
+                              student=sizer if args.student else None, beta=args.beta, seed=args.seed)
 
     seen = build_observer(args, data)  # one for every variant's agent
 

@@ -107,28 +107,39 @@ def planned_move(option: OfferedOption, use_map: bool) -> str:
     return text
 
 
+THOUGHT_STYLES = ("full", "short")
+
+
 def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption],
                   chosen: OfferedOption | None = None, *, use_map: bool = True, thought_chars: int = 1000,
-                  planning_chars: int = 600) -> ExpertAnswer:
+                  planning_chars: int = 600, thought_style: str = "full") -> ExpertAnswer:
     """The answer at ``here``; ``chosen`` (default: the expert's option) is the option
-    the texts argue for, so a deliberate detour can be written in the same voice."""
+    the texts argue for, so a deliberate detour can be written in the same voice.
+    ``thought_style`` ``short`` leaves out the Thought's account of what is done (the
+    clause that comes next and the move stay)."""
+    if thought_style not in THOUGHT_STYLES:
+        raise ValueError(f"thought_style must be one of {', '.join(THOUGHT_STYLES)}, not {thought_style!r}")
     chosen = chosen or expert_option(graph, episode, here, options)
     clauses = instruction_clauses(episode.instruction)
     done = clauses_done(len(clauses), progress_along(graph, episode, here))
     distance = graph.distance(here, episode.goal)
-    progress = ("I have just started, nothing of the instruction is done yet." if done == 0
-                else f"Done so far: '{clauses[done - 1]}'.")
+    if thought_style == "short":
+        progress = ""
+    elif done == 0:
+        progress = "I have just started, nothing of the instruction is done yet. "
+    else:
+        progress = f"Done so far: '{clauses[done - 1]}'. "
     if chosen.kind == "stop":
-        thought = f"{progress} I have followed the whole instruction and reached the destination, so I stop here."
+        thought = f"{progress}I have followed the whole instruction and reached the destination, so I stop here."
         planning = "I am at the destination: stop."
     else:
         move = plain_text(chosen.text)
         if here == episode.goal:
-            thought = f"{progress} I am at the destination, but stop is not offered yet, so I {move} and come back."
+            thought = f"{progress}I am at the destination, but stop is not offered yet, so I {move} and come back."
             planning = f"{planned_move(chosen, use_map)}, then come back here and stop."
         else:
             upcoming = clauses[done] if done < len(clauses) else "reach the destination and stop"
-            thought = f"{progress} Next: '{upcoming}'. So I {move}."
+            thought = f"{progress}Next: '{upcoming}'. So I {move}."
             later = clauses[done + 1] if done + 1 < len(clauses) else "stop at the destination"
             planning = f"{planned_move(chosen, use_map)}, then '{later}'."
     return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())
