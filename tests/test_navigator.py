@@ -66,7 +66,7 @@ def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
     records the style."""
     from mapgpt_local.cli import build_parser
     from mapgpt_local.navigator.agreement import thought_move
-    from mapgpt_local.navigator.expert import THOUGHT_STYLES
+    from mapgpt_local.navigator.expert import THOUGHT_STYLES, expert_answer
 
     full = make_demo_data(tmp_path / "full", "--variants", "map")
     short = make_demo_data(tmp_path / "short", "--variants", "map", "--expert-thought", "short")
@@ -88,7 +88,6 @@ def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
                    if a.dest == "expert_thought")
     assert tuple(choices) == THOUGHT_STYLES
     with pytest.raises(ValueError, match="thought_style"):
-        from mapgpt_local.navigator.expert import expert_answer
         expert_answer(None, None, "", [], thought_style="long")
 
 

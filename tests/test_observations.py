@@ -180,7 +180,8 @@ def test_the_registry_captions_navigator_names_its_observations():
 
     registry = ModelRegistry.load()
     for name in ("gemma3-270m-nav-captions", "gemma3-270m-nav-captions-hf",
-                 "gemma3-270m-nav-captions-nomap", "gemma3-270m-nav-captions-nomap-hf"):
+                 "gemma3-270m-nav-captions-nomap", "gemma3-270m-nav-captions-nomap-hf",
+                 "gemma3-270m-nav-captions-short", "gemma3-270m-nav-captions-short-hf"):
         spec = registry.models[name]
         variant = "no-map" if "nomap" in name else "map"
         assert f"--variant {variant} " in spec.training["train_command"], name
@@ -190,6 +191,7 @@ def test_the_registry_captions_navigator_names_its_observations():
         record = json.loads((adapter.parent / "training.json").read_text())
         assert record["observations"] == observations and file_digest(adapter) == record["adapter_gguf_sha256"]
         assert "--captions" in record["data_command"]
+        assert ("--expert-thought short" in record["data_command"]) == ("short" in name), name
     assert "observations" not in registry.models["gemma3-270m-nav"].training  # the blind navigator reads none
 
 
