@@ -177,6 +177,25 @@ def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, float, 
     return named, right, agree
 
 
+def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
+    """The answers split by what the expert did: of the states where it stops, how
+    many the answer stops at; how often the answer stops where it moves; and, on the
+    states where it moves, which answers were its choice (one 0/1 per such state)."""
+    expert_stops = stopped_there = stopped_early = 0
+    on_moves = []
+    for row, answer in zip(rows, answers):
+        offered = _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
+        stop = next((o.label for o in offered if o.kind == "stop"), None)
+        if stop is not None and answer["expert"] == stop:
+            expert_stops += 1
+            stopped_there += answer["chosen"] == stop
+        else:
+            stopped_early += stop is not None and answer["chosen"] == stop
+            on_moves.append(float(answer["chosen"] == answer["expert"]))
+    return {"expert_stops": expert_stops, "stopped_there": stopped_there, "stopped_early": stopped_early,
+            "on_moves": on_moves}
+
+
 def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
     """Each row's prompt answered as ``run`` with ``run_flags`` would answer it, one
     JSON line per row in ``out`` (resumed; a file of other flags is refused)."""
@@ -262,12 +281,30 @@ def states(args) -> list[str]:
         table.append(f"| {name} (`{path or 'no adapter'}`) | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | "
                      f"{diff} | {100 * named_n / len(rows):.0f}% | {share(right)} | {share(agree)} | {seconds:.2f} |")
     table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | |")
+    split = {name: stop_figures(rows, results[name]) for name, _ in named}
+    reference = np.array(split[named[0][0]]["on_moves"])
+    move_idx = resample_indices(len(reference), 2000, 0)
+    apart = ["| adapter | stopped at the expert's stops | stopped where the expert moves | expert's choice on "
+             "its moves % [95%] | paired difference to the first [95%] |", "|---|---|---|---|---|"]
+    for name, _ in named:
+        f = split[name]
+        hits = np.array(f["on_moves"])
+        low, high = (100 * v for v in bootstrap_interval(hits, move_idx))
+        diff = ""
+        if name != named[0][0]:
+            dl, dh = (100 * v for v in bootstrap_interval(hits - reference, move_idx))
+            diff = f"{100 * (hits - reference).mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
+        apart.append(f"| {name} | {f['stopped_there']} of {f['expert_stops']} | {f['stopped_early']} of "
+                     f"{len(hits)} | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | {diff} |")
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
             f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label. The last "
             f"three columns read the answer's Thought where it names its move ({THOUGHT_MOVE_WORDS}): how "
             "often it does, how often that move is the expert's, and how often the action letter is that "
-            "move's (the model acting on what it wrote).", "", *table, ""]
+            "move's (the model acting on what it wrote).", "", *table, "",
+            "The same answers apart by what the expert does: stop (where it stops, and where the answer "
+            "stops instead of moving) or move (the expert's choice on the states where it moves; intervals "
+            "over those states):", "", *apart, ""]
 
 
 def export(snapshot: Path) -> Path:

@@ -247,6 +247,31 @@ def test_the_base_model_rows_run_the_registry_base_without_an_adapter():
     assert navigator.base_model(["--model", "mine.gguf"]) == []
 
 
+def test_states_split_stops_from_moves():
+    """The states table's stop/move split: an answer's stop counts at the expert's
+    stop, a stop where the expert moves counts apart, and states without a stop option
+    are moves."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("navigator_script", REPO / "eval" / "navigator.py")
+    navigator = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(navigator)
+
+    def row(options):
+        return {"messages": [{"role": "user", "content": f"Instruction: x\nAction options (step 1): {options!r}"}]}
+
+    with_stop = row(["A. stop", "B. go forward to Place 1: <a hall>", "C. turn left to Place 2: <a door>"])
+    no_stop = row(["A. go forward to Place 1: <a hall>", "B. turn left to Place 2: <a door>"])
+    rows = [with_stop, with_stop, with_stop, with_stop, no_stop]
+    answers = [{"expert": "A", "chosen": "A"},   # stopped at the expert's stop
+               {"expert": "A", "chosen": "B"},   # moved on past it
+               {"expert": "B", "chosen": "A"},   # stopped where the expert moves
+               {"expert": "C", "chosen": "C"},   # the expert's move
+               {"expert": "A", "chosen": "A"}]   # A is a move here
+    got = navigator.stop_figures(rows, answers)
+    assert got == {"expert_stops": 2, "stopped_there": 1, "stopped_early": 1, "on_moves": [0.0, 1.0, 1.0]}
+
+
 def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     from mapgpt_local.navigator.agreement import run_choices
 
