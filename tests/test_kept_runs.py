@@ -1,5 +1,5 @@
 """The evaluation runs kept in the repository (``eval/results/val_unseen``, and with
-imported observations ``eval/results/val_unseen_captions``) are what
+imported observations ``eval/results/val_unseen_captions*``) are what
 their tables say: every finished episode is one of the run's seeded selection, and
 its scores are the official scorer's for its own trajectory."""
 
@@ -15,7 +15,8 @@ from mapgpt_local.runner import score_submission
 
 REPO = Path(__file__).resolve().parents[1]
 KEPT = REPO / "eval" / "results" / "val_unseen"
-KEPT_FOLDERS = [KEPT, REPO / "eval" / "results" / "val_unseen_captions"]
+CAPTIONS_FOLDERS = sorted((REPO / "eval" / "results").glob("val_unseen_captions*"))
+KEPT_FOLDERS = [KEPT, *CAPTIONS_FOLDERS]
 RUNS = sorted(d for folder in KEPT_FOLDERS if folder.is_dir() for d in folder.glob("*/*") if has_episodes(d))
 
 
@@ -45,8 +46,8 @@ def test_a_kept_run_rescores_from_its_trajectories(run_dir, real_data, tmp_path)
         assert shipped.is_file() and file_digest(shipped) == config["lora_digest"]
 
 
-@pytest.mark.parametrize("run_dir", [d for d in RUNS if d.parents[1].name == "val_unseen_captions"],
-                         ids=lambda d: f"{d.parent.name}/{d.name}")
+@pytest.mark.parametrize("run_dir", [d for d in RUNS if d.parents[1] in CAPTIONS_FOLDERS],
+                         ids=lambda d: f"{d.parents[1].name}/{d.parent.name}/{d.name}")
 def test_a_kept_captions_run_read_imported_observations(run_dir):
     config = read_config(run_dir)
     assert config["captions"] and config["captions_file"], "a captions row names its captions file and digest"
