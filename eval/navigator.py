@@ -161,14 +161,18 @@ def _option_labels(user: str) -> list[str]:
     return [o.label for o in _prompt_offered(user)]
 
 
+def _row_offered(row: dict) -> list[OfferedOption]:
+    """A held-out row's options, read from its user prompt."""
+    return _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
+
+
 def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, float, int]:
     """(answers whose Thought names its move as the expert's texts do, ``thought_labels``:
     of those, how many name the expert's option, and how many give the letter of the
     option they name)."""
     named = right = agree = 0
     for row, answer in zip(rows, answers):
-        offered = _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
-        said = thought_labels(answer["text"], offered)
+        said = thought_labels(answer["text"], _row_offered(row))
         if said is None:
             continue
         named += 1
@@ -184,8 +188,7 @@ def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
     expert_stops = stopped_there = stopped_early = 0
     on_moves = []
     for row, answer in zip(rows, answers):
-        offered = _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
-        stop = next((o.label for o in offered if o.kind == "stop"), None)
+        stop = next((o.label for o in _row_offered(row) if o.kind == "stop"), None)
         if stop is not None and answer["expert"] == stop:
             expert_stops += 1
             stopped_there += answer["chosen"] == stop
@@ -194,6 +197,18 @@ def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
             on_moves.append(float(answer["chosen"] == answer["expert"]))
     return {"expert_stops": expert_stops, "stopped_there": stopped_there, "stopped_early": stopped_early,
             "on_moves": on_moves}
+
+
+def share_cells(hits, reference, idx) -> tuple[str, str]:
+    """Table cells of a 0/1 array: its share in % with a 95% interval over the
+    resamples ``idx``, and its paired difference to ``reference`` (empty without one)."""
+    low, high = (100 * v for v in bootstrap_interval(hits, idx))
+    share = f"{100 * hits.mean():.1f} [{low:.1f}, {high:.1f}]"
+    if reference is None:
+        return share, ""
+    d = hits - reference
+    dl, dh = (100 * v for v in bootstrap_interval(d, idx))
+    return share, f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
 
 
 def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
@@ -261,24 +276,17 @@ def states(args) -> list[str]:
         results[name] = answer_states(rows, flags, args.runs_dir / "states" / f"{name}.jsonl")
     idx = resample_indices(len(rows), 2000, 0)
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
-    first = None
+    first = np.array([r["chosen"] == r["expert"] for r in results[named[0][0]]], float)
     table = ["| adapter | expert's choice % [95%] | paired difference to the first [95%] | Thought names a place "
              "| ... the expert's | ... and the letter is its | s/decision |",
              "|---|---|---|---|---|---|---|"]
     for name, path in named:
         hits = np.array([r["chosen"] == r["expert"] for r in results[name]], float)
-        low, high = (100 * v for v in bootstrap_interval(hits, idx))
-        diff = ""
-        if first is None:
-            first = hits
-        else:
-            d = hits - first
-            dl, dh = (100 * v for v in bootstrap_interval(d, idx))
-            diff = f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
+        share_cell, diff = share_cells(hits, None if name == named[0][0] else first, idx)
         seconds = np.mean([r["seconds"] for r in results[name]])
         named_n, right, agree = thought_figures(rows, results[name])
         share = (lambda k: f"{100 * k / named_n:.1f}%") if named_n else (lambda k: "")
-        table.append(f"| {name} (`{path or 'no adapter'}`) | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | "
+        table.append(f"| {name} (`{path or 'no adapter'}`) | {share_cell} | "
                      f"{diff} | {100 * named_n / len(rows):.0f}% | {share(right)} | {share(agree)} | {seconds:.2f} |")
     table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | |")
     split = {name: stop_figures(rows, results[name]) for name, _ in named}
@@ -289,13 +297,9 @@ def states(args) -> list[str]:
     for name, _ in named:
         f = split[name]
         hits = np.array(f["on_moves"])
-        low, high = (100 * v for v in bootstrap_interval(hits, move_idx))
-        diff = ""
-        if name != named[0][0]:
-            dl, dh = (100 * v for v in bootstrap_interval(hits - reference, move_idx))
-            diff = f"{100 * (hits - reference).mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
+        share_cell, diff = share_cells(hits, None if name == named[0][0] else reference, move_idx)
         apart.append(f"| {name} | {f['stopped_there']} of {f['expert_stops']} | {f['stopped_early']} of "
-                     f"{len(hits)} | {100 * hits.mean():.1f} [{low:.1f}, {high:.1f}] | {diff} |")
+                     f"{len(hits)} | {share_cell} | {diff} |")
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
             f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label. The last "

@@ -15,7 +15,7 @@ from mapgpt_local.runner import score_submission
 
 REPO = Path(__file__).resolve().parents[1]
 KEPT = REPO / "eval" / "results" / "val_unseen"
-CAPTIONS_FOLDERS = sorted((REPO / "eval" / "results").glob("val_unseen_captions*"))
+CAPTIONS_FOLDERS = sorted(d for d in (REPO / "eval" / "results").glob("val_unseen_captions*") if d.is_dir())
 KEPT_FOLDERS = [KEPT, *CAPTIONS_FOLDERS]
 RUNS = sorted(d for folder in KEPT_FOLDERS if folder.is_dir() for d in folder.glob("*/*") if has_episodes(d))
 

@@ -226,17 +226,23 @@ def test_compare_without_running_tabulates_the_rows_as_they_stand(tmp_path):
     assert "| question |" not in text  # no question has both of its rows
 
 
-def test_the_base_model_rows_run_the_registry_base_without_an_adapter():
-    """The default model carries the navigator's adapter, so a base row that named no
-    model would run the navigator: it names the registry's base, or the user's own."""
+def load_navigator_script():
+    """eval/navigator.py as a module (a script, not part of the package)."""
     import importlib.util
-
-    from mapgpt_local.cli import build_parser
-    from mapgpt_local.llm.registry import ModelRegistry
 
     spec = importlib.util.spec_from_file_location("navigator_script", REPO / "eval" / "navigator.py")
     navigator = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(navigator)
+    return navigator
+
+
+def test_the_base_model_rows_run_the_registry_base_without_an_adapter():
+    """The default model carries the navigator's adapter, so a base row that named no
+    model would run the navigator: it names the registry's base, or the user's own."""
+    from mapgpt_local.cli import build_parser
+    from mapgpt_local.llm.registry import ModelRegistry
+
+    navigator = load_navigator_script()
     registry = ModelRegistry.load()
 
     def adapter(flags):
@@ -251,11 +257,7 @@ def test_states_split_stops_from_moves():
     """The states table's stop/move split: an answer's stop counts at the expert's
     stop, a stop where the expert moves counts apart, and states without a stop option
     are moves."""
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("navigator_script", REPO / "eval" / "navigator.py")
-    navigator = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(navigator)
+    navigator = load_navigator_script()
 
     def row(options):
         return {"messages": [{"role": "user", "content": f"Instruction: x\nAction options (step 1): {options!r}"}]}
