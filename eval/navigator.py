@@ -161,7 +161,7 @@ def _option_labels(user: str) -> list[str]:
     return [o.label for o in _prompt_offered(user)]
 
 
-def _row_offered(row: dict) -> list[OfferedOption]:
+def row_offered(row: dict) -> list[OfferedOption]:
     """A held-out row's options, read from its user prompt."""
     return _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
 
@@ -172,7 +172,7 @@ def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, float, 
     option they name)."""
     named = right = agree = 0
     for row, answer in zip(rows, answers):
-        said = thought_labels(answer["text"], _row_offered(row))
+        said = thought_labels(answer["text"], row_offered(row))
         if said is None:
             continue
         named += 1
@@ -188,7 +188,7 @@ def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
     expert_stops = stopped_there = stopped_early = 0
     on_moves = []
     for row, answer in zip(rows, answers):
-        stop = next((o.label for o in _row_offered(row) if o.kind == "stop"), None)
+        stop = next((o.label for o in row_offered(row) if o.kind == "stop"), None)
         if stop is not None and answer["expert"] == stop:
             expert_stops += 1
             stopped_there += answer["chosen"] == stop

@@ -137,3 +137,50 @@ def test_build_llama_server(tmp_path):
                           timeout=600, env={**os.environ, "CONFIGURE_ONLY": "1", "OUT": str(tmp_path / "bin")})
     assert done.returncode == 0, done.stderr[-2000:]
     assert "configured: llama-server" in done.stdout
+
+
+def _load_stop_cues():
+    import importlib.util
+
+    sys.path.insert(0, str(EVAL))  # it reads eval/navigator.py beside it
+    spec = importlib.util.spec_from_file_location("stop_cues_script", EVAL / "stop_cues.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stop_cues(tmp_path):
+    data = tmp_path / "rows"
+    assert main(["make-data", "--holdout-scans", "0", "--output", str(data), "--quiet", "--limit", "12",
+                 "--variants", "map", "--detour", "0.3", "--seed", "1"]) == 0
+    rows = [json.loads(line) for line in (data / "train.jsonl").read_text().splitlines()]
+    offering = [r for r in rows if "'A. stop'" in r["messages"][-1]["content"]]
+    stops = [r for r in offering if r["target"].rstrip().endswith("Action: A")]
+    assert offering and stops
+
+    stop_cues = _load_stop_cues()
+    cues = stop_cues.stop_cues(rows)
+    assert sum(o for o, _ in cues.values()) == len(offering)
+    assert sum(s for _, s in cues.values()) == len(stops)
+    assert all(s == 0 for (before, _), (_, s) in cues.items() if before == "detour")  # the expert never stops after a detour
+    # the expert's own states: its plan names the stop one move before the goal, and there it stops
+    assert cues[("expert", True)][1] > 0
+
+    page = tmp_path / "cues.md"
+    script("stop_cues.py", data, "--output", page)
+    text = page.read_text()
+    assert f"| all | | {len(offering)} | {len(stops)} |" in text
+
+
+def test_stop_cues_reads_the_plan_and_refuses_a_gap():
+    stop_cues = _load_stop_cues()
+    user = ("Instruction: go\nPrevious Planning:\ngo forward to Place 3, then 'stop at the destination'.\n"
+            "Action options (step 2): ['A. stop', 'B. go forward to Place 4: <a hall>']")
+    assert stop_cues.plan_names_stop(user)
+    assert not stop_cues.plan_names_stop(user.replace("stop at the destination", "walk past the sofa"))
+    with pytest.raises(ValueError, match="Previous Planning"):
+        stop_cues.previous_planning("Action options (step 0): ['A. stop']")
+    rows = [{"id": "e-0", "episode": "e", "variant": "map", "step": 0, "executed": "expert"},
+            {"id": "e-2", "episode": "e", "variant": "map", "step": 2, "executed": "student"}]
+    with pytest.raises(stop_cues.MapGPTError, match="e-2.*step 1"):
+        stop_cues.steps_before(rows)
