@@ -31,6 +31,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
+from mapgpt_local.identity import file_digest  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from navigator import row_offered  # noqa: E402  (eval/navigator.py, beside this file)
@@ -91,7 +92,7 @@ def stop_cues(rows: list[dict]) -> dict[tuple[str, bool], tuple[int, int]]:
 
 
 def render_table(name: str, cues: dict[tuple[str, bool], tuple[int, int]]) -> list[str]:
-    lines = [f"`{name}`:", "",
+    lines = [f"{name}:", "",
              "| step before | plan names the stop | rows offering stop | labelled stop | % |",
              "|---|---|---|---|---|"]
     for (before, names), (offered, stopped) in cues.items():
@@ -126,7 +127,7 @@ def main() -> int:
         if not rows:
             raise SystemExit(f"{path} holds no {args.variant} rows")
         try:
-            lines += render_table(str(folder), stop_cues(rows))
+            lines += render_table(f"`{folder}` (sha256 {file_digest(path)[:12]}...)", stop_cues(rows))
         except MapGPTError as error:
             raise SystemExit(f"{path}: {error}")
     text = "\n".join(lines)
