@@ -108,6 +108,7 @@ def main() -> int:
                           f"--variant {settings['variant']} --seed {settings['seed']} "
                           f"--precision {settings['precision']}"
                           + (f" --max-rows {settings['max_rows']}" if settings.get("max_rows") else "")
+                          + (f" --warmup {settings['warmup']}" if settings.get("warmup") else "")
                           + (f" --decision-weight {settings['decision_weight']}"
                              if settings.get("decision_weight", 1.0) != 1.0 else "")
                           + (f" --init-adapter {settings['init_adapter']}" if settings.get("init_adapter") else "")),

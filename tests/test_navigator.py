@@ -635,22 +635,39 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
 
 
 def test_stopped_and_resumed_training_ends_with_the_same_adapter(tiny, tmp_path):
+    """Stopped inside its warmup and resumed: the rates come from the step, so the
+    adapter is the uninterrupted run's (and the warmup changes it)."""
     model_dir, data = tiny
-    whole, pieces = tmp_path / "whole", tmp_path / "pieces"
-    assert _train(model_dir, data, whole, "--steps", "6", "--precision", "float32") == 0
-    assert _train(model_dir, data, pieces, "--steps", "6", "--stop-at", "3", "--precision", "float32") == 0
+    whole, pieces, steady = tmp_path / "whole", tmp_path / "pieces", tmp_path / "steady"
+    assert _train(model_dir, data, whole, "--steps", "6", "--warmup", "4", "--precision", "float32") == 0
+    assert _train(model_dir, data, pieces, "--steps", "6", "--warmup", "4", "--stop-at", "3",
+                  "--precision", "float32") == 0
     assert not (pieces / "adapter").exists()
     import shutil
 
     moved = tmp_path / "elsewhere" / "data"  # the same files in another folder: the run resumes from there
     shutil.copytree(data, moved)
-    assert _train(model_dir, moved, pieces, "--steps", "6") == 0  # --precision auto keeps the recorded float32
+    assert _train(model_dir, moved, pieces, "--steps", "6") == 2  # without its warmup: other settings, refused
+    # --precision auto keeps the recorded float32
+    assert _train(model_dir, moved, pieces, "--steps", "6", "--warmup", "4") == 0
     a, b = _adapter(whole), _adapter(pieces)
     assert a.keys() == b.keys() and all((a[k] == b[k]).all() for k in a)
+    assert json.loads((whole / "settings.json").read_text())["warmup"] == 4
+    assert _train(model_dir, data, steady, "--steps", "6", "--precision", "float32") == 0
+    c = _adapter(steady)
+    assert any((a[k] != c[k]).any() for k in a)
     assert json.loads((pieces / "train.json").read_text())["pieces"] == 2
     rows = (moved / "train.jsonl").read_text().splitlines()
     (moved / "train.jsonl").write_text("\n".join(rows[1:]) + "\n")
     assert _train(model_dir, moved, pieces, "--steps", "6") == 2  # other rows under the same name: refused
+
+
+def test_learning_rate_rises_over_the_warmup_then_holds():
+    from mapgpt_local.navigator.settings import learning_rate
+
+    rates = [learning_rate(0.1, 4, step) for step in range(7)]
+    assert rates == pytest.approx([0.02, 0.04, 0.06, 0.08, 0.1, 0.1, 0.1])
+    assert [learning_rate(0.1, 0, step) for step in range(3)] == [0.1, 0.1, 0.1]
 
 
 def test_killed_training_resumes_to_the_same_adapter(tiny, tmp_path):

@@ -48,6 +48,9 @@ def add_commands(sub) -> dict:
     tr.add_argument("--steps", type=POSITIVE, default=100, help="optimizer steps in all (pieces included)")
     tr.add_argument("--batch", type=POSITIVE, default=8, help="rows per optimizer step (gradients accumulated)")
     tr.add_argument("--lr", type=bounded(float, 1e-7, 1.0), default=2e-4)
+    tr.add_argument("--warmup", type=bounded(int, 0), default=0, metavar="N",
+                    help="raise the rate linearly to --lr over the first N steps (for a run from --init-adapter, "
+                         "whose optimizer starts afresh)")
     tr.add_argument("--rank", type=POSITIVE, default=8, help="LoRA rank")
     tr.add_argument("--alpha", type=POSITIVE, default=16, help="LoRA alpha (scale alpha/rank)")
     tr.add_argument("--precision", default="auto", choices=["auto", "float32", "bfloat16"],
@@ -149,7 +152,7 @@ def cmd_train(args) -> int:
     if warning:
         print(f"warning: {warning}", file=sys.stderr)
     settings = settings_for(data, path, init_adapter=args.init_adapter, variant=args.variant,
-                                     seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr,
+                                     seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                                      rank=args.rank, alpha=args.alpha, precision=precision,
                                      max_rows=args.max_rows, decision_weight=args.decision_weight)
     check_settings(args.output, settings)  # a mismatch is refused before the model loads

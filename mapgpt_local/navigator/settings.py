@@ -26,6 +26,7 @@ class TrainSettings:
     steps: int = 100
     batch: int = 8
     lr: float = 2e-4
+    warmup: int = 0  # steps over which the rate rises linearly to lr (learning_rate)
     rank: int = 8
     alpha: int = 16
     targets: tuple[str, ...] = LORA_TARGETS
@@ -40,6 +41,15 @@ REQUIRED_SETTINGS = ("data", "data_sha256", "model", "model_sha256")
 # where the files were when the run started: their digests say what they are, so a
 # run resumes from another checkout or data folder holding the same files
 LOCATION_SETTINGS = ("data", "model", "init_adapter")
+
+
+def learning_rate(lr: float, warmup: int, step: int) -> float:
+    """The rate of the optimizer step after ``step`` steps: ``lr``, reached linearly
+    over the first ``warmup`` steps. A run from ``init_adapter`` starts with a fresh
+    optimizer, whose first Adam steps move every LoRA weight by about the full rate
+    whatever its gradient's size: a warmup keeps them from shaking what the adapter
+    had learnt."""
+    return lr if step >= warmup else lr * (step + 1) / (warmup + 1)
 
 
 def recorded_settings(folder: Path) -> dict:

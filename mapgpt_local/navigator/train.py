@@ -19,7 +19,7 @@ from .adapter import attach_lora, initial_lora, load_initial_lora, trainable
 from .checkpoints import History, read_checkpoint, write_checkpoint
 from .loss import AnswerLoss
 from .samples import batch_rows, encode, load_rows, training_rows
-from .settings import TrainSettings, check_settings
+from .settings import TrainSettings, check_settings, learning_rate
 
 
 def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path | None = None,
@@ -71,6 +71,8 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
             optimizer.zero_grad(set_to_none=True)
             got = loss_fn.batch(batch, backward=True)
             loss_sum, n_tokens = got.loss, got.tokens
+            for group in optimizer.param_groups:  # from the step alone, so a resumed run has the same rates
+                group["lr"] = learning_rate(settings.lr, settings.warmup, step)
             optimizer.step()
             step += 1
             seconds = time.monotonic() - t0
