@@ -1,7 +1,7 @@
 """Where make-data rows teach the stop: the rows that offer it, split by who took the
 step that led there and by what the prompt's Previous Planning says comes next.
 
-    python eval/stop_cues.py DIR [DIR ...] [--file train.jsonl] [--variant map] [--output FILE]
+    python eval/stop_cues.py DIR [DIR ...] [--file train.jsonl] [--variant map] [--note TEXT] [--output FILE]
 
 A navigator reads no distance to the goal: the prompt tells it it has arrived only
 through what it sees and through its own Previous Planning, which the expert ends,
@@ -109,13 +109,15 @@ def main() -> int:
     parser.add_argument("data", nargs="+", type=Path, help="make-data folders")
     parser.add_argument("--file", default="train.jsonl", help="which rows of each folder (train.jsonl, heldout.jsonl)")
     parser.add_argument("--variant", default="map", help="the rows' variant")
+    parser.add_argument("--note", default=None, help="a line saying how the folders were made")
     parser.add_argument("--output", type=Path, default=None)
     args = parser.parse_args()
     lines = ["# Where the rows teach the stop", "",
              f"- command: `python eval/stop_cues.py {shlex.join(sys.argv[1:])}`",
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
              f"- written by code {describe(code_version())}",
-             f"- date: {time.strftime('%Y-%m-%d', time.gmtime())}", "",
+             f"- date: {time.strftime('%Y-%m-%d', time.gmtime())}",
+             *([f"- note: {args.note}"] if args.note else []), "",
              f"Rows of each folder's `{args.file}` ({args.variant}) that offer stop. Step before: who acted "
              "in the state before (the expert, a deliberate detour, the student of a DAgger round), so whose "
              f"plan the prompt carries; plan names the stop: its Previous Planning ends `{STOP_NEXT}`.", ""]
