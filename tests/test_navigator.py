@@ -659,7 +659,8 @@ def test_stopped_and_resumed_training_ends_with_the_same_adapter(tiny, tmp_path)
     assert json.loads((pieces / "train.json").read_text())["pieces"] == 2
     rows = (moved / "train.jsonl").read_text().splitlines()
     (moved / "train.jsonl").write_text("\n".join(rows[1:]) + "\n")
-    assert _train(model_dir, moved, pieces, "--steps", "6") == 2  # other rows under the same name: refused
+    # other rows under the same name: refused (with the run's own --warmup, so only the rows differ)
+    assert _train(model_dir, moved, pieces, "--steps", "6", "--warmup", "4") == 2
 
 
 def test_learning_rate_rises_over_the_warmup_then_holds():
