@@ -32,11 +32,12 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.identity import file_digest  # noqa: E402
+from mapgpt_local.navigator.expert import STOP_CLAUSE  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from navigator import row_offered  # noqa: E402  (eval/navigator.py, beside this file)
 
-STOP_NEXT = "then 'stop at the destination'"
+STOP_NEXT = f"then '{STOP_CLAUSE}'"
 FIRST_STEP = "(first step)"
 ACTION = re.compile(r"^Action: ([A-Z])\s*$", re.M)
 

@@ -23,6 +23,8 @@ from ..sim.graph import NavGraph
 _CLAUSE_BREAK = re.compile(r"[.;!?]+|,\s*(?:and\s+)?then\b|\s+and\s+then\b|,\s+and\s+(?=[a-z]+\b)", re.IGNORECASE)
 # the answer grammars admit printable ASCII only, the JSON schema no '"' or '\'
 _UNSAFE = re.compile(r'[^ !#-\[\]-~]')
+# the last clause of every plan made one move before the goal; eval/stop_cues.py reads it
+STOP_CLAUSE = "stop at the destination"
 
 
 @dataclass(frozen=True)
@@ -140,7 +142,7 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
         else:
             upcoming = clauses[done] if done < len(clauses) else "reach the destination and stop"
             thought = f"{progress}Next: '{upcoming}'. So I {move}."
-            later = clauses[done + 1] if done + 1 < len(clauses) else "stop at the destination"
+            later = clauses[done + 1] if done + 1 < len(clauses) else STOP_CLAUSE
             planning = f"{planned_move(chosen, use_map)}, then '{later}'."
     return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())
 
