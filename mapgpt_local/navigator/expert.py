@@ -23,8 +23,11 @@ from ..sim.graph import NavGraph
 _CLAUSE_BREAK = re.compile(r"[.;!?]+|,\s*(?:and\s+)?then\b|\s+and\s+then\b|,\s+and\s+(?=[a-z]+\b)", re.IGNORECASE)
 # the answer grammars admit printable ASCII only, the JSON schema no '"' or '\'
 _UNSAFE = re.compile(r'[^ !#-\[\]-~]')
-# the last clause of every plan made one move before the goal; eval/stop_cues.py reads it
+# the words eval/stop_cues.py and eval/stop_openings.py look for: the last clause of every
+# plan made one move before the goal, and the two ways a Thought opens where stop is offered
 STOP_CLAUSE = "stop at the destination"
+STOP_OPENING = "I have followed the whole instruction"
+MOVE_OPENING = "Next:"
 
 
 @dataclass(frozen=True)
@@ -132,7 +135,7 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
     else:
         progress = f"Done so far: '{clauses[done - 1]}'. "
     if chosen.kind == "stop":
-        thought = f"{progress}I have followed the whole instruction and reached the destination, so I stop here."
+        thought = f"{progress}{STOP_OPENING} and reached the destination, so I stop here."
         planning = "I am at the destination: stop."
     else:
         move = plain_text(chosen.text)
@@ -141,7 +144,7 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
             planning = f"{planned_move(chosen, use_map)}, then come back here and stop."
         else:
             upcoming = clauses[done] if done < len(clauses) else "reach the destination and stop"
-            thought = f"{progress}Next: '{upcoming}'. So I {move}."
+            thought = f"{progress}{MOVE_OPENING} '{upcoming}'. So I {move}."
             later = clauses[done + 1] if done + 1 < len(clauses) else STOP_CLAUSE
             planning = f"{planned_move(chosen, use_map)}, then '{later}'."
     return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import copy
 import inspect
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from .samples import Sample, shared_prefix
 
@@ -19,7 +19,8 @@ from .samples import Sample, shared_prefix
 class BatchLoss:
     """Summed cross-entropies of a batch: all answer tokens (``loss``/``tokens``, the
     unweighted figure the loss curve shows), the choice's tokens, and how many rows'
-    action letters were the argmax at every one of their tokens (teacher-forced)."""
+    action letters were the argmax at every one of their tokens (teacher-forced);
+    ``row_losses``: each row's summed answer-token cross-entropy, in batch order."""
 
     loss: float = 0.0
     tokens: int = 0
@@ -27,6 +28,7 @@ class BatchLoss:
     decision_tokens: int = 0
     actions_right: int = 0
     rows: int = 0
+    row_losses: list[float] = field(default_factory=list)
 
 
 class AnswerLoss:
@@ -91,7 +93,8 @@ class AnswerLoss:
             if backward:
                 ((per_token * self._weights(s)).sum() / total_weight).backward()
             per_token = per_token.detach()
-            result.loss += float(per_token.sum())
+            result.row_losses.append(float(per_token.sum()))
+            result.loss += result.row_losses[-1]
             result.tokens += len(s.target)
             if s.decision:
                 result.decision_loss += float(per_token[list(s.decision)].sum())
