@@ -1,7 +1,7 @@
 """Every script in eval/ runs at its smallest setting, so a refactor that breaks one
 fails here rather than the next time someone wants its figures. Each check reads
 what the script prints, not only its exit status. (grammar_numerics.py,
-navigator.py and ship_navigator.py have tests of their own.)"""
+navigator.py, ship_navigator.py and stop_openings.py have tests of their own.)"""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ from tests.conftest import require
 
 REPO = Path(__file__).resolve().parents[1]
 EVAL = REPO / "eval"
-COVERED_ELSEWHERE = {"grammar_numerics.py", "navigator.py", "ship_navigator.py"}
+COVERED_ELSEWHERE = {"grammar_numerics.py", "navigator.py", "ship_navigator.py", "stop_openings.py"}
 
 
 def script(name: str, *args, timeout: int = 600, env: dict | None = None) -> str:

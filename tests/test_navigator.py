@@ -514,6 +514,82 @@ def test_cached_prefix_loss_equals_the_full_forward(tiny):
     assert loss == pytest.approx(want, rel=1e-4)
 
 
+def load_stop_openings_script():
+    """eval/stop_openings.py as a module (it reads eval/navigator.py beside it)."""
+    import importlib.util
+
+    sys.path.insert(0, str(REPO / "eval"))
+    spec = importlib.util.spec_from_file_location("stop_openings_script", REPO / "eval" / "stop_openings.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_stop_openings_finds_the_decision_words_of_both_thought_styles():
+    openings = load_stop_openings_script()
+    full = "Thought: Done so far: 'go up'. I have followed the whole instruction and reached the destination."
+    assert openings.opening_prefix(full + "\nAction: A") == ("Thought: Done so far: 'go up'. ", True)
+    short = "Thought: Next: 'turn left'. So I go forward to Place 2: <a hall>.\nAction: B"
+    assert openings.opening_prefix(short) == ("Thought: ", False)
+    with pytest.raises(MapGPTError, match="opens neither"):
+        openings.opening_prefix("Thought: I am at the destination, but stop is not offered yet.\nAction: A")
+    with pytest.raises(MapGPTError, match="Thought:"):
+        openings.opening_prefix("Action: A")
+
+
+def test_stop_openings_margin_is_the_two_openings_log_probability_apart(tiny, tmp_path):
+    """Each state's margin is log p(stop opening) - log p(move opening) of a full
+    forward pass over the prompt and that text; the margins are kept and resumed, a
+    file of another adapter refused; the expert's labels on the make-data rows are
+    found from their Thoughts, and the script's table counts them."""
+    import torch
+
+    openings = load_stop_openings_script()
+    model_dir, data = tiny
+    model, engine = _load(model_dir)
+    model.eval()
+    rows = openings.stop_states(read_rows(data / "train.jsonl"))
+    rows = [r for r in rows if r["variant"] == "map"]
+    navigator = load_navigator_script()
+    for r in rows:  # the Thought says stop exactly where the label is the stop option
+        stop = next(o.label for o in navigator.row_offered(r) if o.kind == "stop")
+        assert openings.opening_prefix(r["target"])[1] == (parse_answer(r["target"], list(r["labels"])).action == stop)
+    assert any(openings.opening_prefix(r["target"])[1] for r in rows)
+    assert not all(openings.opening_prefix(r["target"])[1] for r in rows)
+    rows = rows[:3]
+    header = {"adapter": None, "rows": "x"}
+    kept = tmp_path / "openings" / "base.jsonl"
+    got = openings.margins(model, engine, rows, kept, header, progress=False)
+
+    def log_p(prompt, answer):
+        with torch.no_grad():
+            logits = model(input_ids=torch.tensor([list(prompt) + list(answer)])).logits[0].float()
+        at = torch.log_softmax(logits[len(prompt) - 1: -1], -1)
+        return float(at[torch.arange(len(answer)), torch.tensor(answer)].sum())
+
+    for r in rows:
+        stop, move = openings.opening_samples(r, engine)
+        assert stop.target != move.target
+        want = log_p(stop.prompt, stop.target) - log_p(move.prompt, move.target)
+        assert got[r["id"]] == pytest.approx(want, abs=1e-3)
+    assert len(kept.read_text().splitlines()) == 1 + len(rows)
+    again = openings.margins(None, engine, rows, kept, header, progress=False)  # no model: all kept
+    assert again == pytest.approx(got, abs=1e-4)
+    with pytest.raises(SystemExit, match="another adapter"):
+        openings.margins(model, engine, rows, kept, {**header, "adapter": "other.gguf"}, progress=False)
+
+    page = tmp_path / "openings.md"
+    done = subprocess.run([sys.executable, str(REPO / "eval" / "stop_openings.py"), "--data", data, "--file",
+                           "train.jsonl", "--model", model_dir, "--adapter", "base", "--threads", "1",
+                           "--runs-dir", tmp_path / "runs", "--output", page, "--quiet"],
+                          capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    every = openings.stop_states([r for r in read_rows(data / "train.jsonl") if r["variant"] == "map"])
+    n_stop = sum(openings.opening_prefix(r["target"])[1] for r in every)
+    assert f"at the expert's {n_stop} stops | ... where it moves (of {len(every) - n_stop})" in page.read_text()
+    assert "| base (`no adapter`) |" in page.read_text()
+
+
 def test_decision_spans_are_the_chosen_place_and_the_action_letter():
     from mapgpt_local.navigator.samples import decision_spans, tokens_in
 
