@@ -18,7 +18,8 @@ Per adapter: how many of the expert's stops and of its moves lean to stop, and t
 AUC of the margin between the two (0.5: it cannot tell them apart). With
 ``--answers DIR`` (the ``states/`` folder ``eval/navigator.py states`` keeps, one
 ``NAME.jsonl`` per adapter, of the same rows), its free-running answers beside: where
-they stopped, and how often the margin's sign agreed with them. A state's margin
+their Thought opened with the stop and where their action was the stop (the letter
+can part from the Thought), and how often the margin's sign agreed with each. A state's margin
 needs the prompt once (about 1000 tokens) and two openings of a few tokens, against
 an answer of about 75 generated tokens, so an adapter is ranked without running it.
 Margins are kept in ``--runs-dir``/openings/NAME.jsonl and resumed.
@@ -50,6 +51,11 @@ from navigator import named_path, row_offered  # noqa: E402  (eval/navigator.py,
 _THOUGHT = re.compile(r"^Thought: (.*)$", re.M)
 
 
+def _first_opening(text: str) -> str | None:
+    found = [(text.find(opening), opening) for opening in (STOP_OPENING, MOVE_OPENING) if opening in text]
+    return min(found)[1] if found else None
+
+
 def opening_prefix(target: str) -> tuple[str, bool]:
     """(the answer's text before its decision words: ``Thought: `` and any progress
     clause; whether the expert's Thought opens with the stop)."""
@@ -57,11 +63,17 @@ def opening_prefix(target: str) -> tuple[str, bool]:
     if thought is None:
         raise MapGPTError(f"a target without its 'Thought:' line: {target[:80]!r}")
     text = thought.group(1)
-    found = [(text.find(opening), opening) for opening in (STOP_OPENING, MOVE_OPENING) if opening in text]
-    if not found:
+    opening = _first_opening(text)
+    if opening is None:
         raise MapGPTError(f"a Thought that opens neither {STOP_OPENING!r} nor {MOVE_OPENING!r}: {text[:80]!r}")
-    at, opening = min(found)
-    return target[: thought.start(1) + at], opening == STOP_OPENING
+    return target[: thought.start(1) + text.find(opening)], opening == STOP_OPENING
+
+
+def opens_with_stop(answer: str) -> bool:
+    """Whether an answer's Thought takes the stop's opening before the move's (an
+    answer whose Thought has neither does not)."""
+    thought = _THOUGHT.search(answer)
+    return thought is not None and _first_opening(thought.group(1)) == STOP_OPENING
 
 
 def stop_states(rows: list[dict]) -> list[dict]:
@@ -83,32 +95,36 @@ def opening_samples(row: dict, engine) -> tuple:
     return Sample(row["id"], prompt, answer(STOP_OPENING)), Sample(row["id"], prompt, answer(MOVE_OPENING))
 
 
-def margins(model, engine, rows: list[dict], out: Path, header: dict, progress: bool = True) -> dict[str, float]:
-    """Row id -> log p(stop opening) - log p(move opening), each row kept in ``out``
-    as it is scored (resumed; a file of another adapter or other rows is refused)."""
-    import torch
-    from tqdm import tqdm
-
-    from mapgpt_local.navigator.loss import AnswerLoss
-
-    done: dict[str, float] = {}
+def margins(load, rows: list[dict], out: Path, header: dict, progress: bool = True) -> dict[str, dict]:
+    """Row id -> {margin: log p(stop opening) - log p(move opening), seconds}, each row
+    kept in ``out`` as it is scored (resumed; a file of another adapter or other rows
+    is refused). ``load()`` gives (model, engine), called only if a row is left to score."""
+    done: dict[str, dict] = {}
     if out.is_file():
         lines = out.read_text().splitlines()
         if not lines or json.loads(lines[0]) != header:
             raise SystemExit(f"{out} holds margins of another adapter, model or rows: remove it or use another "
                              "--runs-dir")
-        done = {d["id"]: d["margin"] for d in map(json.loads, lines[1:])}
+        done = {d["id"]: d for d in map(json.loads, lines[1:])}
     else:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(header) + "\n")
     todo = [r for r in rows if r["id"] not in done]
     if todo:
+        import torch
+        from tqdm import tqdm
+
+        from mapgpt_local.navigator.loss import AnswerLoss
+
+        model, engine = load()
         loss = AnswerLoss(model)
         with out.open("a") as sink, torch.no_grad():
             for row in tqdm(todo, desc=out.stem, unit="state", disable=not progress):
+                started = time.monotonic()
                 stop, move = loss.batch(list(opening_samples(row, engine)), backward=False).row_losses
-                done[row["id"]] = move - stop
-                sink.write(json.dumps({"id": row["id"], "margin": round(move - stop, 5)}) + "\n")
+                done[row["id"]] = {"id": row["id"], "margin": round(move - stop, 5),
+                                   "seconds": round(time.monotonic() - started, 3)}
+                sink.write(json.dumps(done[row["id"]]) + "\n")
                 sink.flush()
     return {r["id"]: done[r["id"]] for r in rows}
 
@@ -121,9 +137,10 @@ def auc(positive: list[float], negative: list[float]) -> float | None:
     return wins / (len(positive) * len(negative))
 
 
-def free_running_stops(rows: list[dict], answers_file: Path, adapter_sha: str | None) -> dict[str, bool] | None:
-    """Row id -> whether the states tool's kept answer stopped; refused if its answers
-    were made by another adapter or lack one of the rows."""
+def free_running(rows: list[dict], answers_file: Path, adapter_sha: str | None) -> dict[str, tuple[bool, bool]] | None:
+    """Row id -> (the states tool's kept answer opened its Thought with the stop, it
+    took the stop option); refused if its answers were made by another adapter or lack
+    one of the rows."""
     if not answers_file.is_file():
         return None
     lines = answers_file.read_text().splitlines()
@@ -136,31 +153,35 @@ def free_running_stops(rows: list[dict], answers_file: Path, adapter_sha: str | 
     if missing:
         raise SystemExit(f"{answers_file} has no answer for {len(missing)} of the rows (first {missing[0]})")
     stops = {r["id"]: next(o.label for o in row_offered(r) if o.kind == "stop") for r in rows}
-    return {i: answers[i]["chosen"] == stops[i] for i in stops}
+    return {i: (opens_with_stop(answers[i]["text"]), answers[i]["chosen"] == stops[i]) for i in stops}
 
 
-def table(results: list[tuple[str, str, dict[str, float], dict[str, bool] | None, float]],
+def table(results: list[tuple[str, str, dict[str, dict], dict[str, tuple[bool, bool]] | None]],
           expert_stops: dict[str, bool]) -> list[str]:
     n_stop = sum(expert_stops.values())
     n_move = len(expert_stops) - n_stop
     lines = [f"| adapter | leans to stop at the expert's {n_stop} stops | ... where it moves (of {n_move}) | "
-             "AUC, stops against moves | free-running: stopped at its stops | ... where it moves | "
-             "sign agrees with the free-running answer % | s/state |",
-             "|---|---|---|---|---|---|---|---|"]
-    for name, path, margin, free, seconds in results:
+             "AUC, stops against moves | free-running Thought opens with the stop: at its stops, where it moves "
+             "| free-running action is the stop: at its stops, where it moves | sign agrees with the opening % "
+             "| ... with the action % | s/state |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    for name, path, scored, free in results:
+        margin = {i: d["margin"] for i, d in scored.items()}
         at_stops = [m for i, m in margin.items() if expert_stops[i]]
         at_moves = [m for i, m in margin.items() if not expert_stops[i]]
         area = auc(at_stops, at_moves)
         cells = [f"{name} (`{path}`)", str(sum(m > 0 for m in at_stops)), str(sum(m > 0 for m in at_moves)),
                  "" if area is None else f"{area:.3f}"]
         if free is None:
-            cells += ["", "", ""]
+            cells += ["", "", "", ""]
         else:
-            agree = sum((margin[i] > 0) == free[i] for i in margin)
-            cells += [str(sum(free[i] for i in margin if expert_stops[i])),
-                      str(sum(free[i] for i in margin if not expert_stops[i])),
-                      f"{100 * agree / len(margin):.1f}"]
-        cells.append("" if seconds is None else f"{seconds:.2f}")
+            for k in (0, 1):
+                cells.append(f"{sum(free[i][k] for i in margin if expert_stops[i])}, "
+                             f"{sum(free[i][k] for i in margin if not expert_stops[i])}")
+            for k in (0, 1):
+                cells.append(f"{100 * sum((margin[i] > 0) == free[i][k] for i in margin) / len(margin):.1f}")
+        timed = [d["seconds"] for d in scored.values() if "seconds" in d]
+        cells.append(f"{sum(timed) / len(timed):.2f}" if timed else "")
         lines.append("| " + " | ".join(cells) + " |")
     return lines
 
@@ -200,25 +221,28 @@ def main() -> int:
         raise SystemExit(f"{path}: {error}")
     set_threads(args.threads)
     spec = ModelRegistry.load().resolve_base(args.model, backend="transformers")
-    base, engine = hf.load_for_training(spec)
-    base.eval()
+    loaded = []  # the base and its engine, loaded once an adapter has a state left to score
+
+    def loader(adapter: Path | None):
+        def load():
+            if not loaded:
+                base, engine = hf.load_for_training(spec)
+                loaded[:] = [base.eval(), engine]
+            base, engine = loaded
+            return (hf.with_adapter(copy.deepcopy(base), adapter) if adapter is not None else base), engine
+        return load
+
     results = []
     for name, adapter in args.adapter:
         if adapter is None and name != "base":
             raise SystemExit(f"--adapter {name!r}: give NAME=FILE (or base)")
         sha = file_digest(adapter) if adapter is not None and adapter.is_file() else None
-        model = hf.with_adapter(copy.deepcopy(base), adapter) if adapter is not None else base
         header = {"adapter": str(adapter) if adapter else None, "adapter_sha256": sha, "model": spec.name,
                   "rows": file_digest(path), "variant": args.variant}
-        started = time.monotonic()
-        before = (args.runs_dir / "openings" / f"{name}.jsonl")
-        kept = len(before.read_text().splitlines()) - 1 if before.is_file() else 0
-        margin = margins(model, engine, rows, before, header, progress=not args.quiet)
-        fresh = len(rows) - kept
-        seconds = (time.monotonic() - started) / fresh if fresh > 0 else None
-        free = free_running_stops(rows, args.answers / f"{name}.jsonl", sha) if args.answers else None
-        results.append((name, str(adapter or "no adapter"), margin, free, seconds))
-        del model
+        scored = margins(loader(adapter), rows, args.runs_dir / "openings" / f"{name}.jsonl", header,
+                         progress=not args.quiet)
+        free = free_running(rows, args.answers / f"{name}.jsonl", sha) if args.answers else None
+        results.append((name, str(adapter or "no adapter"), scored, free))
     lines = ["# Which way each adapter leans where it could stop", "",
              f"- command: `python eval/stop_openings.py {shlex.join(sys.argv[1:])}`",
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
@@ -228,8 +252,10 @@ def main() -> int:
              f"The {len(rows)} `{args.variant}` rows of `{path}` (sha256 {file_digest(path)[:12]}...) that offer "
              f"stop. Margin: log p(`{STOP_OPENING}`) - log p(`{MOVE_OPENING}`) after the answer's text before "
              "them, teacher-forced by the transformers backend (base "
-             f"`{spec.name}`); it leans to stop where the margin is above 0. s/state: seconds a state on this "
-             "machine (blank where every margin was kept from before).", "", *table(results, expert_stops), ""]
+             f"`{spec.name}`); it leans to stop where the margin is above 0. Free-running: the states tool's "
+             "kept answer to the same prompt, its Thought's opening and its action apart (the action letter "
+             "can part from the Thought). s/state: seconds a state's margin took where it was scored (blank "
+             "where the kept margins do not say).", "", *table(results, expert_stops), ""]
     text = "\n".join(lines)
     if args.output:
         args.output.write_text(text + "\n")

@@ -535,6 +535,9 @@ def test_stop_openings_finds_the_decision_words_of_both_thought_styles():
         openings.opening_prefix("Thought: I am at the destination, but stop is not offered yet.\nAction: A")
     with pytest.raises(MapGPTError, match="Thought:"):
         openings.opening_prefix("Action: A")
+    assert openings.opens_with_stop(full) and not openings.opens_with_stop(short)
+    assert not openings.opens_with_stop("Thought: Next: 'stop once I have followed the whole instruction'.")
+    assert not openings.opens_with_stop("Thought: I am at the destination, but stop is not offered yet.")
 
 
 def test_stop_openings_margin_is_the_two_openings_log_probability_apart(tiny, tmp_path):
@@ -559,7 +562,8 @@ def test_stop_openings_margin_is_the_two_openings_log_probability_apart(tiny, tm
     rows = rows[:3]
     header = {"adapter": None, "rows": "x"}
     kept = tmp_path / "openings" / "base.jsonl"
-    got = openings.margins(model, engine, rows, kept, header, progress=False)
+    got = {i: d["margin"] for i, d in openings.margins(lambda: (model, engine), rows, kept, header,
+                                                          progress=False).items()}
 
     def log_p(prompt, answer):
         with torch.no_grad():
@@ -573,21 +577,39 @@ def test_stop_openings_margin_is_the_two_openings_log_probability_apart(tiny, tm
         want = log_p(stop.prompt, stop.target) - log_p(move.prompt, move.target)
         assert got[r["id"]] == pytest.approx(want, abs=1e-3)
     assert len(kept.read_text().splitlines()) == 1 + len(rows)
-    again = openings.margins(None, engine, rows, kept, header, progress=False)  # no model: all kept
-    assert again == pytest.approx(got, abs=1e-4)
-    with pytest.raises(SystemExit, match="another adapter"):
-        openings.margins(model, engine, rows, kept, {**header, "adapter": "other.gguf"}, progress=False)
 
-    page = tmp_path / "openings.md"
-    done = subprocess.run([sys.executable, str(REPO / "eval" / "stop_openings.py"), "--data", data, "--file",
-                           "train.jsonl", "--model", model_dir, "--adapter", "base", "--threads", "1",
-                           "--runs-dir", tmp_path / "runs", "--output", page, "--quiet"],
-                          capture_output=True, text=True, timeout=600)
-    assert done.returncode == 0, done.stderr[-2000:]
+    def unloadable():
+        raise AssertionError("every margin is kept: nothing to load")
+
+    again = openings.margins(unloadable, rows, kept, header, progress=False)
+    assert {i: d["margin"] for i, d in again.items()} == pytest.approx(got, abs=1e-4)
+    assert all(d["seconds"] > 0 for d in again.values())
+    with pytest.raises(SystemExit, match="another adapter"):
+        openings.margins(lambda: (model, engine), rows, kept, {**header, "adapter": "other.gguf"}, progress=False)
+
+    # the states tool's answers beside: here the expert's own, so its counts are the expert's
     every = openings.stop_states([r for r in read_rows(data / "train.jsonl") if r["variant"] == "map"])
     n_stop = sum(openings.opening_prefix(r["target"])[1] for r in every)
-    assert f"at the expert's {n_stop} stops | ... where it moves (of {len(every) - n_stop})" in page.read_text()
-    assert "| base (`no adapter`) |" in page.read_text()
+    answers = tmp_path / "states"
+    answers.mkdir()
+    lines = [json.dumps({"run_flags": [], "lora_sha256": None})]
+    lines += [json.dumps({"id": r["id"], "chosen": parse_answer(r["target"], list(r["labels"])).action,
+                          "text": r["target"]}) for r in every]
+    (answers / "base.jsonl").write_text("\n".join(lines) + "\n")
+    page = tmp_path / "openings.md"
+    command = [sys.executable, str(REPO / "eval" / "stop_openings.py"), "--data", data, "--file", "train.jsonl",
+               "--model", model_dir, "--adapter", "base", "--threads", "1", "--runs-dir", tmp_path / "runs",
+               "--answers", answers, "--output", page, "--quiet"]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    text = page.read_text()
+    assert f"at the expert's {n_stop} stops | ... where it moves (of {len(every) - n_stop})" in text
+    row = next(line for line in text.splitlines() if line.startswith("| base (`no adapter`) |"))
+    assert row.split(" | ")[4:6] == [f"{n_stop}, 0", f"{n_stop}, 0"]
+    lines[0] = json.dumps({"run_flags": [], "lora_sha256": "0" * 64})
+    (answers / "base.jsonl").write_text("\n".join(lines) + "\n")
+    done = subprocess.run(command, capture_output=True, text=True, timeout=600)
+    assert done.returncode != 0 and "answers are of the adapter" in done.stderr
 
 
 def test_decision_spans_are_the_chosen_place_and_the_action_letter():
