@@ -34,6 +34,7 @@ import os
 import platform
 import re
 import shlex
+import statistics
 import sys
 import time
 from pathlib import Path
@@ -161,16 +162,17 @@ def table(results: list[tuple[str, str, dict[str, dict], dict[str, tuple[bool, b
     n_stop = sum(expert_stops.values())
     n_move = len(expert_stops) - n_stop
     lines = [f"| adapter | leans to stop at the expert's {n_stop} stops | ... where it moves (of {n_move}) | "
-             "AUC, stops against moves | free-running Thought opens with the stop: at its stops, where it moves "
+             "median margin at its stops, where it moves | AUC, stops against moves | free-running Thought opens with the stop: at its stops, where it moves "
              "| free-running action is the stop: at its stops, where it moves | sign agrees with the opening % "
              "| ... with the action % | s/state |",
-             "|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for name, path, scored, free in results:
         margin = {i: d["margin"] for i, d in scored.items()}
         at_stops = [m for i, m in margin.items() if expert_stops[i]]
         at_moves = [m for i, m in margin.items() if not expert_stops[i]]
         area = auc(at_stops, at_moves)
         cells = [f"{name} (`{path}`)", str(sum(m > 0 for m in at_stops)), str(sum(m > 0 for m in at_moves)),
+                 ", ".join(f"{statistics.median(m):+.2f}" if m else "" for m in (at_stops, at_moves)),
                  "" if area is None else f"{area:.3f}"]
         if free is None:
             cells += ["", "", "", ""]

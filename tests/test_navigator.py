@@ -605,7 +605,7 @@ def test_stop_openings_margin_is_the_two_openings_log_probability_apart(tiny, tm
     text = page.read_text()
     assert f"at the expert's {n_stop} stops | ... where it moves (of {len(every) - n_stop})" in text
     row = next(line for line in text.splitlines() if line.startswith("| base (`no adapter`) |"))
-    assert row.split(" | ")[4:6] == [f"{n_stop}, 0", f"{n_stop}, 0"]
+    assert row.split(" | ")[5:7] == [f"{n_stop}, 0", f"{n_stop}, 0"]
     lines[0] = json.dumps({"run_flags": [], "lora_sha256": "0" * 64})
     (answers / "base.jsonl").write_text("\n".join(lines) + "\n")
     done = subprocess.run(command, capture_output=True, text=True, timeout=600)
