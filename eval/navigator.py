@@ -211,6 +211,20 @@ def share_cells(hits, reference, idx) -> tuple[str, str]:
     return share, f"{100 * d.mean():+.1f} [{dl:+.1f}, {dh:+.1f}]"
 
 
+def kept_records(out: Path, header: dict, refusal: str) -> dict[str, dict]:
+    """The JSON records kept in ``out`` by their ``id``, under its first line ``header``
+    (a new file is begun with it); a file begun under another header is refused,
+    ``refusal`` saying what it holds."""
+    if out.is_file():
+        lines = out.read_text().splitlines()
+        if not lines or json.loads(lines[0]) != header:
+            sys.exit(f"{out} {refusal}: remove it or use another --runs-dir")
+        return {d["id"]: d for d in map(json.loads, lines[1:])}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(header) + "\n")
+    return {}
+
+
 def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
     """Each row's prompt answered as ``run`` with ``run_flags`` would answer it, one
     JSON line per row in ``out`` (resumed; a file of other flags is refused)."""
@@ -225,15 +239,7 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
 
     args = build_parser().parse_args(["run", *run_flags])
     header = {"run_flags": run_flags, "lora_sha256": file_digest(Path(args.lora)) if args.lora else None}
-    done = {}
-    if out.is_file():
-        lines = out.read_text().splitlines()
-        if not lines or json.loads(lines[0]) != header:
-            sys.exit(f"{out} holds answers of other run flags or another adapter: remove it or use another --runs-dir")
-        done = {d["id"]: d for d in map(json.loads, lines[1:])}
-    else:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(header) + "\n")
+    done = kept_records(out, header, "holds answers of other run flags or another adapter")
     todo = [r for r in rows if r["id"] not in done]
     if todo:
         # the prompts are the rows' own: the agent gives the backend and the constraint's bounds, its

@@ -47,7 +47,7 @@ from mapgpt_local.identity import file_digest  # noqa: E402
 from mapgpt_local.navigator.expert import MOVE_OPENING, STOP_OPENING  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
-from navigator import named_path, row_offered  # noqa: E402  (eval/navigator.py, beside this file)
+from navigator import kept_records, named_path, row_offered  # noqa: E402  (eval/navigator.py, beside this file)
 
 _THOUGHT = re.compile(r"^Thought: (.*)$", re.M)
 
@@ -100,16 +100,7 @@ def margins(load, rows: list[dict], out: Path, header: dict, progress: bool = Tr
     """Row id -> {margin: log p(stop opening) - log p(move opening), seconds}, each row
     kept in ``out`` as it is scored (resumed; a file of another adapter or other rows
     is refused). ``load()`` gives (model, engine), called only if a row is left to score."""
-    done: dict[str, dict] = {}
-    if out.is_file():
-        lines = out.read_text().splitlines()
-        if not lines or json.loads(lines[0]) != header:
-            raise SystemExit(f"{out} holds margins of another adapter, model or rows: remove it or use another "
-                             "--runs-dir")
-        done = {d["id"]: d for d in map(json.loads, lines[1:])}
-    else:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(header) + "\n")
+    done = kept_records(out, header, "holds margins of another adapter, model or rows")
     todo = [r for r in rows if r["id"] not in done]
     if todo:
         import torch
