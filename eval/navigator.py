@@ -255,7 +255,8 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
                     constraint = c.answer_constraint(labels)
                 request = CompletionRequest(system=roles.get("system", ""), user=roles["user"], constraint=constraint,
                                             max_tokens=c.max_tokens, temperature=c.temperature,
-                                            seed=c.seed + row["step"])
+                                            seed=c.seed + row["step"],
+                                            stop_label=next((o.label for o in row_offered(row) if o.kind == "stop"), None))
                 got = agent.backend.complete(request)
                 chosen = parse_answer(got.text, labels, c.prompt.response_format).action
                 expert = parse_answer(row["target"], labels, c.prompt.response_format).action

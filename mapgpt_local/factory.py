@@ -13,7 +13,7 @@ from .errors import MapGPTError
 
 # options that only an in-process model can use, and the words a refusal gives
 _MODEL_OPTIONS = {"lora": "--lora", "mmproj": "--mmproj", "action_scores": "--action-scores",
-                  "chat_format": "--chat-format", "model": "--model"}
+                  "chat_format": "--chat-format", "model": "--model", "stop_bias": "--stop-bias"}
 
 
 def refuse_model_options(args) -> None:
@@ -47,12 +47,16 @@ def build_backend(args):
             raise MapGPTError("--lora loads an adapter in-process: a server loads its own (llama-server --lora FILE)")
         if args.forced_tokens != "one-at-a-time":
             raise MapGPTError("--forced-tokens is for in-process decoding: a server evaluates its own way")
+        if args.stop_bias:
+            raise MapGPTError("--stop-bias changes the logits in-process: a server decodes its own way")
         return OpenAIBackend.connect(args.base_url, args.model, api_key=args.api_key or os.environ.get("OPENAI_API_KEY"),
                                      dialect=args.server_dialect, endpoint=args.endpoint, n_ctx=args.n_ctx,
                                      grammar_dir=args.grammars, timeout=args.request_timeout, retries=args.retries)
     from .llm.registry import ModelRegistry
 
     spec = ModelRegistry.load().resolve(args.model, backend=name)
+    if args.stop_bias and args.response_format != "text":
+        raise MapGPTError("--stop-bias reads the text answer's 'Thought:' line: it needs --response-format text")
     if args.chat_format:
         spec = dataclasses.replace(spec, chat_format=args.chat_format)
     if name == "llama-cpp":
@@ -62,16 +66,22 @@ def build_backend(args):
         threads = args.threads
         if (args.mmproj or spec.mmproj()) and n > 1:  # one model per episode in flight: split the cores
             threads, n = threads or max(1, llama_cpp.default_threads() // n), 1
-        return llama_cpp.load(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
-                              grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
-                              action_scores=args.action_scores, mmproj=args.mmproj, sequences=n,
-                              weight_layout=args.weight_layout, lora=args.lora, forced_tokens=args.forced_tokens)
-    if name == "transformers":
+        backend = llama_cpp.load(spec, n_ctx=args.n_ctx, threads=threads, seed=args.seed,
+                                 grammar_engine=args.grammar_engine, grammar_dir=args.grammars,
+                                 action_scores=args.action_scores, mmproj=args.mmproj, sequences=n,
+                                 weight_layout=args.weight_layout, lora=args.lora, forced_tokens=args.forced_tokens)
+    elif name == "transformers":
         from .llm import hf
 
-        return hf.load(spec, n_ctx=args.n_ctx, grammar_dir=args.grammars, action_scores=args.action_scores,
-                       lora=args.lora, forced_tokens=args.forced_tokens)
-    raise MapGPTError(f"unknown backend {name!r}")
+        backend = hf.load(spec, n_ctx=args.n_ctx, grammar_dir=args.grammars, action_scores=args.action_scores,
+                          lora=args.lora, forced_tokens=args.forced_tokens)
+    else:
+        raise MapGPTError(f"unknown backend {name!r}")
+    if args.stop_bias:  # before siblings() copy the backend's settings
+        from .navigator.stop_bias import StopBias
+
+        backend.stop_bias = StopBias(args.stop_bias)
+    return backend
 
 
 def observation_warning(backend, observer) -> str | None:

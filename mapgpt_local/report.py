@@ -46,7 +46,7 @@ QUIET_KEYS = {"merged_from", "data_files", "bboxes", "prompt_files", "grammar_fi
 # not the defaults its config happens to hold
 MODEL_KEYS = {"backend", "model", "model_name", "model_path", "context_size", "n_ctx", "lora", "lora_digest", "lora_path", "threads",
               "temperature", "max_tokens", "chat_format", "grammar_engine", "base_url", "endpoint", "server_dialect",
-              "mmproj", "response_format", "weight_layout", "forced_tokens", "system", "script"}
+              "mmproj", "response_format", "weight_layout", "forced_tokens", "stop_bias", "system", "script"}
 
 
 @dataclass

@@ -86,7 +86,7 @@ PROVENANCE_KEYS = frozenset({"code", "merged_from"})
 # Settings that joined the `run` command's identity later, with the value every run
 # made before them had: such a run resumes (and compares) as a run with that value.
 # Only identities written by `run` (they all name their backend) get them.
-LEGACY_SETTINGS = {"weight_layout": "repacked", "forced_tokens": "batch", "objects": "auto"}
+LEGACY_SETTINGS = {"weight_layout": "repacked", "forced_tokens": "batch", "objects": "auto", "stop_bias": 0.0}
 
 # Keys an identity holds paths in. Older identities held absolute paths: they read
 # back in the portable form (``locations.portable_path``) that identities now hold.

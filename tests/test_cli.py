@@ -171,3 +171,11 @@ def test_export_lora_without_its_extra_is_one_line_naming_it(tmp_path, capsys, m
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "export-lora needs gguf" in err[0] and "pip install -e '.[train]'" in err[0]
     assert not (tmp_path / "x.gguf").exists()
+
+
+def test_a_stop_bias_is_refused_where_it_cannot_apply(tmp_path, capsys):
+    assert run_cli("run", "--backend", "rule", "--stop-bias", "1.5", "--output", tmp_path / "a", "--quiet") == 2
+    assert "--stop-bias cannot apply to --backend rule" in capsys.readouterr().err
+    assert run_cli("run", "--stop-bias", "1.5", "--response-format", "json", "--output", tmp_path / "b", "--quiet") == 2
+    assert "--stop-bias reads the text answer's 'Thought:' line" in capsys.readouterr().err
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mapgpt_local.decoding import AnswerConstraint, FreeText, OutlinesMatcher, decode_answer
+from mapgpt_local.decoding import AnswerConstraint, FreeText, OpeningBias, OutlinesMatcher, decode_answer
 from mapgpt_local.decoding.matchers import apply_bitmask
 from tests.conftest import require
 
@@ -128,6 +128,26 @@ def test_option_scores_are_read_from_the_raw_logits_at_the_action_slot():
     assert answer.text == "Action: A"  # the mask chose A
     p_b = np.exp(5.0) / (np.exp(5.0) + np.exp(4.0))
     assert answer.option_scores == pytest.approx({"A": 1 - p_b, "B": p_b})  # the model's own preference
+
+
+def test_an_opening_bias_turns_the_draw_only_where_its_text_applies_and_past_its_margin():
+    at_start = lambda text: text == ""  # noqa: E731
+    # x leads y by 1 nat at position 0 (and at every later one: wants x, second y)
+    source = lambda: ScriptedSource(["x", "x", "<eos>"], second={0: "y", 1: "y"})  # noqa: E731
+    y = np.array([TOKEN["y"]])
+    assert run(source(), FreeText(), budget=2, bias=OpeningBias(y, 0.9, at_start)).text == "xx"
+    assert run(source(), FreeText(), budget=2, bias=OpeningBias(y, 1.1, at_start)).text == "yx"  # position 1 untouched
+    assert run(source(), FreeText(), budget=2, bias=OpeningBias(y, 1.1, lambda text: True)).text == "yy"
+
+
+def test_an_opening_bias_leaves_the_constraint_and_the_option_scores_alone():
+    source = ScriptedSource(["Action: ", "A"], second={1: "B"})
+    answer = run(source, ListMatcher(["Action: ", "B"]), labels=("A", "B"),
+                 letter_tokens=lambda: {"A": TOKEN["A"], "B": TOKEN["B"]},
+                 bias=OpeningBias(np.array([TOKEN["A"]]), 10.0, lambda text: True))
+    assert answer.text == "Action: B"  # the matcher still decides
+    p_a = np.exp(5.0) / (np.exp(5.0) + np.exp(4.0))
+    assert answer.option_scores == pytest.approx({"A": p_a, "B": 1 - p_a})  # unbiased
 
 
 def test_one_option_has_probability_one_without_reading_logits():

@@ -80,6 +80,23 @@ def test_stop_only_when_offered(backend, demo):
     assert all(kinds["A"] == "stop" for kinds in [{o.label: o.kind for o in r.step.options} for r in late])
 
 
+def test_a_stop_bias_turns_the_thoughts_first_word_only_where_stop_is_offered(backend, demo):
+    from mapgpt_local.llm.local import LocalBackend
+    from mapgpt_local.navigator.stop_bias import StopBias
+
+    def thought(request, nats=0.0):
+        biased = LocalBackend(backend.engine, backend.sequence, stop_bias=StopBias(nats) if nats else None)
+        return parse_answer(biased.complete(short(request)).text, list(request.constraint.labels)).thought
+
+    requests = varied_requests(demo, 50)
+    offered = [r for r in requests if r.stop_label == "A" and r.step.options[0].kind == "stop"]
+    early = next(r for r in requests if r.stop_label is None and len(r.step.options) > 1)
+    assert all(o.kind != "stop" for o in early.step.options)
+    plain = next(r for r in offered if not thought(r).startswith("I"))  # the base model does not open so itself
+    assert thought(plain, 50.0).startswith("I")
+    assert thought(early, 50.0) == thought(early)
+
+
 def test_action_scores_are_probabilities_over_the_options(backend, demo):
     request = short(varied_requests(demo, 50)[10])
     scores = backend.complete(request).option_scores

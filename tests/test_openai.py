@@ -182,6 +182,8 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
         assert "--action-scores" in capsys.readouterr().err
         assert main([*args, "--base-url", server.url, "--forced-tokens", "batch", "--output", str(tmp_path / "e")]) == 2
         assert "--forced-tokens is for in-process decoding" in capsys.readouterr().err
+        assert main([*args, "--base-url", server.url, "--stop-bias", "2", "--output", str(tmp_path / "f")]) == 2
+        assert "--stop-bias changes the logits in-process" in capsys.readouterr().err
     assert main(["run", "--backend", "openai", "--output", str(tmp_path / "d")]) == 2
     assert "needs --base-url" in capsys.readouterr().err
 

@@ -86,6 +86,10 @@ def add_agent_args(g) -> None:
     g.add_argument("--weight-layout", default="plain", choices=["plain", "repacked"],
                    help="llama.cpp text models: plain (answers independent of --parallel) or llama.cpp's CPU repacking "
                         "(faster prompts on some CPUs; --parallel 1 only)")
+    g.add_argument("--stop-bias", type=bounded(float, -50.0, 50.0), default=0.0, metavar="NATS",
+                   help="the navigators trained here: add NATS to the logits of the tokens that begin the stop's "
+                        "Thought opening ('I have followed the whole instruction') where stop is offered "
+                        "(mapgpt_local/navigator/stop_bias.py); in-process backends, text answers")
     g.add_argument("--action-scores", action="store_true", help="record each option letter's probability at 'Action:'")
     g.add_argument("--lora", type=Path, default=None,
                    help="a LoRA adapter: its GGUF for llama-cpp, its peft folder for transformers (see train, export-lora)")

@@ -45,6 +45,26 @@ class DecodedAnswer:
     stop_reason: str  # "stop" or "length"
 
 
+@dataclass(frozen=True)
+class OpeningBias:
+    """``nats`` added to the logits of ``tokens`` at each free position of the answer
+    whose text so far ``applies`` to: a nudge towards one way of opening a sentence
+    (``navigator.stop_bias`` builds the stop's). Added before sampling and masking,
+    so a constraint still decides what may come; the option scores read at
+    ``Action:`` stay the raw logits'."""
+
+    tokens: np.ndarray
+    nats: float
+    applies: Callable[[str], bool]
+
+    def apply(self, logits: np.ndarray, text: str) -> bool:
+        """Add the bias to ``logits`` in place where the text calls for it; whether it did."""
+        if not self.nats or not self.applies(text):
+            return False
+        logits[self.tokens] += self.nats
+        return True
+
+
 def sample_token(logits: np.ndarray, temperature: float, rng: np.random.Generator) -> int:
     """Greedy at temperature 0, else a draw from softmax(logits / T)."""
     if temperature <= 0:
@@ -78,7 +98,7 @@ FORCED_TOKENS = ("one-at-a-time", "batch")
 def decode_answer(source: TokenSource, matcher: TokenMatcher, *, budget: int, temperature: float,
                   rng: np.random.Generator, labels=(),
                   letter_tokens: Callable[[], dict[str, int]] | None = None,
-                  forced_tokens: str = "one-at-a-time") -> DecodedAnswer:
+                  forced_tokens: str = "one-at-a-time", bias: OpeningBias | None = None) -> DecodedAnswer:
     """Generate one answer of at most ``budget`` tokens.
 
     Tokens the matcher forces are taken without sampling. Otherwise a token is
@@ -94,6 +114,9 @@ def decode_answer(source: TokenSource, matcher: TokenMatcher, *, budget: int, te
     ``"batch"`` evaluates each run of them at once: a little faster, but a batch
     sums in another order, and the last-bit differences flip near-tied greedy
     choices later in the answer and the episode.
+
+    ``bias`` (an ``OpeningBias``) changes the logits a token is drawn from where its
+    text applies.
     """
     if forced_tokens not in FORCED_TOKENS:
         raise ValueError(f"forced_tokens must be one of {FORCED_TOKENS}, not {forced_tokens!r}")
@@ -108,6 +131,8 @@ def decode_answer(source: TokenSource, matcher: TokenMatcher, *, budget: int, te
         new = matcher.forced_tokens()[: budget - len(out)]
         if not new:
             logits = source.logits() if logits is None else logits
+            if bias is not None:
+                bias.apply(logits, text)
             token = sample_token(logits, temperature, rng)
             if not matcher.accepts(token):
                 matcher.mask(logits)

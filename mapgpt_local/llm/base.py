@@ -38,8 +38,9 @@ class CompletionRequest:
     """One model call.
 
     ``images`` are ``(label, path)`` pairs in prompt order (one-stage system);
-    ``constraint`` is None for unconstrained decoding; ``step`` is the step behind
-    the prompt (for policy backends only).
+    ``constraint`` is None for unconstrained decoding; ``stop_label`` is the stop
+    option's letter where the step offers stop; ``step`` is the step behind the
+    prompt (for policy backends only).
     """
 
     system: str
@@ -49,6 +50,7 @@ class CompletionRequest:
     max_tokens: int = 256
     temperature: float = 0.0
     seed: int = 0
+    stop_label: str | None = None
     step: StepView | None = field(default=None, compare=False)
 
     @property

@@ -205,6 +205,9 @@ class TransformersEngine:
         ids = self._texts().get(letter)
         return ids[0] if ids else None
 
+    def token_pieces(self) -> list[tuple[int, str]]:
+        return [(i, text) for text, ids in self._texts().items() for i in ids]
+
     def _ending_tokens(self, end: str) -> np.ndarray:
         """The ids of the tokens whose text holds ``end`` (what may close a field)."""
         if end not in self._enders:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, ContextManager, Protocol
+from typing import TYPE_CHECKING, Callable, ContextManager, Protocol
 
 import numpy as np
 
@@ -23,6 +23,9 @@ from ..decoding.matchers import TokenMatcher
 from ..errors import ModelError
 from .base import Capabilities, Completion, CompletionRequest
 from .prefill import PREFILL_CHUNK, aligned_batches, aligned_reuse, common_prefix, reusable_prefix
+
+if TYPE_CHECKING:
+    from ..navigator.stop_bias import StopBias
 
 
 class KVSequence(Protocol):
@@ -99,6 +102,10 @@ class Engine(Protocol):
         """The token that is exactly ``letter`` (what follows ``Action: ``), if any."""
         ...
 
+    def token_pieces(self) -> list[tuple[int, str]]:
+        """(id, text) of every token that generated text can hold."""
+        ...
+
     def matcher(self, constraint: AnswerConstraint | None) -> TokenMatcher: ...
 
     def takes_images(self) -> bool: ...
@@ -127,6 +134,7 @@ class LocalBackend:
     forced_tokens: str = "one-at-a-time"  # how the decoding loop evaluates forced tokens (decode_answer)
     # the observations its registry record says the model was trained on (None: none, or unknown)
     trained_on: dict | str | None = None
+    stop_bias: "StopBias | None" = None  # navigator.stop_bias: nats on the stop opening where stop is offered
     _letters: dict = field(default_factory=dict, init=False, repr=False)
     _image_tokens: dict = field(default_factory=dict, init=False, repr=False)
     _last_prompt: list[int] = field(default_factory=list, init=False, repr=False)
@@ -153,7 +161,7 @@ class LocalBackend:
 
     def siblings(self) -> list["LocalBackend"]:
         """Backends on the engine's other sequences (same model, same settings)."""
-        return [LocalBackend(self.engine, s, self.action_scores, self.forced_tokens, self.trained_on)
+        return [LocalBackend(self.engine, s, self.action_scores, self.forced_tokens, self.trained_on, self.stop_bias)
                 for s in self.engine.sequences() if s is not self.sequence]
 
     # -- tokens -------------------------------------------------------------
@@ -230,12 +238,13 @@ class LocalBackend:
         prefill_seconds = time.perf_counter() - started
         matcher = self.engine.matcher(request.constraint)
         letters = (lambda: self.letter_tokens(request.option_labels)) if self.action_scores else None
+        bias = self.stop_bias.for_request(request, self.engine.token_pieces, self.model) if self.stop_bias else None
         with self.sequence.generating():
             answer = decode_answer(_Source(self.sequence, self.engine.decoder()), matcher,
                                    budget=request.token_budget(len(tokens), self.context_size),
                                    temperature=request.temperature, rng=np.random.default_rng(request.seed),
                                    labels=request.option_labels, letter_tokens=letters,
-                                   forced_tokens=self.forced_tokens)
+                                   forced_tokens=self.forced_tokens, bias=bias)
         return Completion(answer.text, len(tokens), len(answer.tokens), time.perf_counter() - started, cached,
                           answer.option_scores, answer.stop_reason, prefill_seconds)
 

@@ -260,6 +260,7 @@ class MapGPTAgent:
             max_tokens=c.max_tokens,
             temperature=c.temperature,
             seed=c.seed + len(st.steps),
+            stop_label=next((o.label for o in options if o.kind == "stop"), None),
             step=StepView(
                 episode_id=st.episode.id,
                 instruction=st.episode.instruction,

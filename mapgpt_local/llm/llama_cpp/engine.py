@@ -122,6 +122,17 @@ class LlamaCppEngine:
                     self._letters.setdefault(piece.decode(), token)
         return self._letters.get(letter)
 
+    def token_pieces(self) -> list[tuple[int, str]]:
+        """Every token's text (special tokens detokenize to nothing; a fragment of a
+        multi-byte character is left out)."""
+        pieces = []
+        for token in range(self.llm.n_vocab()):
+            try:
+                pieces.append((token, self.llm.detokenize([token]).decode()))
+            except UnicodeDecodeError:
+                continue
+        return pieces
+
     def matcher(self, constraint: AnswerConstraint | None) -> TokenMatcher:
         """The decoding loop's matcher for this answer shape and option set (cheap:
         llguidance computes token masks lazily while decoding)."""
