@@ -4,7 +4,7 @@
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
                                      [--tasks r2r,reverie] [--only ROWS] [--no-run] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
-                                    [--output FILE] [-- RUN FLAGS]
+                                    [--adapter-flags NAME=FLAGS ...] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py training --training NAME=DIR [NAME=DIR ...] [--up-to N] [--output FILE]
     python eval/navigator.py runs --run NAME=DIR [NAME=DIR ...] [--title T] [--output FILE]
 
@@ -62,6 +62,21 @@ def named_path(item: str) -> tuple[str, Path | None]:
     if not name or (sep and not path):
         raise argparse.ArgumentTypeError(f"{item!r}: give NAME=PATH")
     return name, Path(path) if sep else None
+
+
+def named_flags(item: str) -> tuple[str, list[str]]:
+    """``NAME=FLAGS`` as (NAME, the run flags FLAGS spells, split as a shell would)."""
+    name, sep, flags = item.partition("=")
+    if not name or not sep or not flags.strip():
+        raise argparse.ArgumentTypeError(f"{item!r}: give NAME=FLAGS, e.g. 'cont20=--stop-bias 0.5'")
+    return name, shlex.split(flags)
+
+
+def adapter_run_flags(name: str, path: Path | None, shared: list[str], own: dict[str, list[str]]) -> list[str]:
+    """The run flags ``states`` answers one adapter's rows with: the shared ones after
+    ``--``, that adapter's own (``--adapter-flags``), then its ``--lora``."""
+    flags = [*shared, *own.get(name, [])]
+    return [*flags, *(["--lora", str(path)] if path else base_model(flags))]
 
 
 def base_model(run_flags: list[str]) -> list[str]:
@@ -277,9 +292,12 @@ def states(args) -> list[str]:
         if path is None and name != "base":
             sys.exit(f"--adapter {name!r}: give NAME=FILE.gguf (or base)")
         named.append((name, path))
+    own = dict(args.adapter_flags)
+    if set(own) - {name for name, _ in named}:
+        sys.exit(f"--adapter-flags names no --adapter: {', '.join(sorted(set(own) - {n for n, _ in named}))}")
     results = {}
     for name, path in named:
-        flags = [*args.extra, *(["--lora", str(path)] if path else base_model(args.extra))]
+        flags = adapter_run_flags(name, path, args.extra, own)
         results[name] = answer_states(rows, flags, args.runs_dir / "states" / f"{name}.jsonl")
     idx = resample_indices(len(rows), 2000, 0)
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
@@ -293,7 +311,8 @@ def states(args) -> list[str]:
         seconds = np.mean([r["seconds"] for r in results[name]])
         named_n, right, agree = thought_figures(rows, results[name])
         share = (lambda k: f"{100 * k / named_n:.1f}%") if named_n else (lambda k: "")
-        table.append(f"| {name} (`{path or 'no adapter'}`) | {share_cell} | "
+        flags = f", `{shlex.join(own[name])}`" if name in own else ""
+        table.append(f"| {name} (`{path or 'no adapter'}`{flags}) | {share_cell} | "
                      f"{diff} | {100 * named_n / len(rows):.0f}% | {share(right)} | {share(agree)} | {seconds:.2f} |")
     table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | |")
     split = {name: stop_figures(rows, results[name]) for name, _ in named}
@@ -309,7 +328,7 @@ def states(args) -> list[str]:
                      f"{len(hits)} | {share_cell} | {diff} |")
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
-            f"`{shlex.join(args.extra)}`. Expert's choice: the answer's action is the row's label. The last "
+            f"`{shlex.join(args.extra)}` (an adapter's own after its file). Expert's choice: the answer's action is the row's label. The last "
             f"three columns read the answer's Thought where it names its move ({THOUGHT_MOVE_WORDS}): how "
             "often it does, how often that move is the expert's, and how often the action letter is that "
             "move's (the model acting on what it wrote).", "", *table, "",
@@ -591,6 +610,9 @@ def main() -> int:
     parser.add_argument("--rows", type=int, default=None, help="states: the first N held-out rows (seeded order)")
     parser.add_argument("--adapter", nargs="+", type=named_path, default=[], metavar="NAME=FILE",
                         help="states: adapters to compare (base: none), the first is the reference")
+    parser.add_argument("--adapter-flags", nargs="+", action="extend", type=named_flags, default=[],
+                        metavar="NAME=FLAGS", help="states: run flags of one adapter's answers only, after the "
+                                                   "shared ones (e.g. 'cont20-bias=--stop-bias 0.5')")
     parser.add_argument("--map-adapter", type=Path)
     parser.add_argument("--nomap-adapter", type=Path)
     parser.add_argument("--sample", type=int, default=216)

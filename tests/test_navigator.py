@@ -1,5 +1,6 @@
 """The navigator pipeline: expert labels, training data, LoRA training and export."""
 
+import argparse
 import json
 import re
 import signal
@@ -251,6 +252,20 @@ def test_the_base_model_rows_run_the_registry_base_without_an_adapter():
     base = dict(navigator.compare_grid("r2r", Path("map.gguf"), None, ["--threads", "1"]))["base model (Gemma 3 270M)"]
     assert adapter([]) is not None and adapter(base) is None
     assert navigator.base_model(["--model", "mine.gguf"]) == []
+
+
+def test_states_gives_each_adapter_the_shared_flags_then_its_own():
+    navigator = load_navigator_script()
+    own = dict([navigator.named_flags("biased=--stop-bias 0.5 --threads 1")])
+    assert own == {"biased": ["--stop-bias", "0.5", "--threads", "1"]}
+    shared = ["--captions", "c.json"]
+    assert navigator.adapter_run_flags("biased", Path("a.gguf"), shared, own) == [
+        "--captions", "c.json", "--stop-bias", "0.5", "--threads", "1", "--lora", "a.gguf"]
+    assert navigator.adapter_run_flags("plain", Path("a.gguf"), shared, own) == ["--captions", "c.json", "--lora", "a.gguf"]
+    assert navigator.adapter_run_flags("base", None, [], {"base": ["--model", "m.gguf"]}) == ["--model", "m.gguf"]
+    for bad in ("biased", "biased=", "=--threads 1"):
+        with pytest.raises(argparse.ArgumentTypeError, match="give NAME=FLAGS"):
+            navigator.named_flags(bad)
 
 
 def test_states_split_stops_from_moves():
