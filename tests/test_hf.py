@@ -118,6 +118,23 @@ def test_unconstrained_generation(text_backend, demo):
     assert text_backend.complete(request).text == completion.text  # greedy: the same answer again
 
 
+def test_a_stop_bias_opens_the_thought_with_the_stop_where_it_is_offered(text_backend, demo):
+    from mapgpt_local.llm.local import LocalBackend
+    from mapgpt_local.navigator.stop_bias import StopBias
+
+    def thought(request, bias=None):
+        c = dataclasses.replace(request.constraint, thought_chars=40, planning_chars=20, distance_chars=10)
+        backend = LocalBackend(text_backend.engine, text_backend.sequence, stop_bias=bias)
+        return parse_answer(backend.complete(dataclasses.replace(request, constraint=c)).text, list(c.labels)).thought
+
+    requests = varied_requests(demo, 50)
+    offered = next(r for r in requests if r.stop_label == "A")
+    early = next(r for r in requests if r.stop_label is None)
+    assert not thought(offered).startswith("I")  # the random model does not open so by itself
+    assert thought(offered, StopBias(50.0)).startswith("I")
+    assert thought(early, StopBias(50.0)) == thought(early)
+
+
 def test_vision_model_one_stage(tmp_path, demo):
     _require("torch", "transformers", "outlines", "PIL")
     from tests.tiny_models import build_vision_model
