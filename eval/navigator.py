@@ -46,7 +46,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
-from mapgpt_local.llm.base import OfferedOption  # noqa: E402
+from mapgpt_local.llm.base import OfferedOption, stop_label  # noqa: E402
 from mapgpt_local.navigator.agreement import named_share, run_choices, thought_labels  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
@@ -203,7 +203,7 @@ def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
     expert_stops = stopped_there = stopped_early = 0
     on_moves = []
     for row, answer in zip(rows, answers):
-        stop = next((o.label for o in row_offered(row) if o.kind == "stop"), None)
+        stop = stop_label(row_offered(row))
         if stop is not None and answer["expert"] == stop:
             expert_stops += 1
             stopped_there += answer["chosen"] == stop
@@ -271,7 +271,7 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
                 request = CompletionRequest(system=roles.get("system", ""), user=roles["user"], constraint=constraint,
                                             max_tokens=c.max_tokens, temperature=c.temperature,
                                             seed=c.seed + row["step"],
-                                            stop_label=next((o.label for o in row_offered(row) if o.kind == "stop"), None))
+                                            stop_label=stop_label(row_offered(row)))
                 got = agent.backend.complete(request)
                 chosen = parse_answer(got.text, labels, c.prompt.response_format).action
                 expert = parse_answer(row["target"], labels, c.prompt.response_format).action
@@ -293,8 +293,9 @@ def states(args) -> list[str]:
             sys.exit(f"--adapter {name!r}: give NAME=FILE.gguf (or base)")
         named.append((name, path))
     own = dict(args.adapter_flags)
-    if set(own) - {name for name, _ in named}:
-        sys.exit(f"--adapter-flags names no --adapter: {', '.join(sorted(set(own) - {n for n, _ in named}))}")
+    unknown = set(own) - {name for name, _ in named}
+    if unknown:
+        sys.exit(f"--adapter-flags names no --adapter: {', '.join(sorted(unknown))}")
     results = {}
     for name, path in named:
         flags = adapter_run_flags(name, path, args.extra, own)

@@ -32,6 +32,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.identity import file_digest  # noqa: E402
+from mapgpt_local.llm.base import stop_label  # noqa: E402
 from mapgpt_local.navigator.expert import STOP_CLAUSE  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
@@ -80,7 +81,7 @@ def stop_cues(rows: list[dict]) -> dict[tuple[str, bool], tuple[int, int]]:
     offered, stopped = Counter(), Counter()
     for row in rows:
         user = next(m["content"] for m in row["messages"] if m["role"] == "user")
-        stop = next((o.label for o in row_offered(row) if o.kind == "stop"), None)
+        stop = stop_label(row_offered(row))
         if stop is None:
             continue
         action = ACTION.search(row["target"])

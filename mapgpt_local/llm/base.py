@@ -20,6 +20,12 @@ class OfferedOption:
     viewpoint: str | None = None  # where it leads (None for stop)
 
 
+def stop_label(options) -> str | None:
+    """The letter of the stop option among ``options`` (anything with ``label`` and
+    ``kind``), or None where stopping is not offered."""
+    return next((o.label for o in options if o.kind == "stop"), None)
+
+
 @dataclass(frozen=True)
 class StepView:
     """The facts of a step behind its prompt, for backends that are policies (rule,

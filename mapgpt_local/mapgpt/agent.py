@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from ..data.episodes import Episode
 from ..decoding.constraint import AnswerConstraint
 from ..errors import EpisodeError
-from ..llm.base import Backend, Completion, CompletionRequest, OfferedOption, StepView
+from ..llm.base import Backend, Completion, CompletionRequest, OfferedOption, StepView, stop_label
 from ..observe.views import Observer
 from ..sim.env import Action, Observation, Route, Stop
 from ..sim.graph import NavGraph
@@ -260,7 +260,7 @@ class MapGPTAgent:
             max_tokens=c.max_tokens,
             temperature=c.temperature,
             seed=c.seed + len(st.steps),
-            stop_label=next((o.label for o in options if o.kind == "stop"), None),
+            stop_label=stop_label(options),
             step=StepView(
                 episode_id=st.episode.id,
                 instruction=st.episode.instruction,

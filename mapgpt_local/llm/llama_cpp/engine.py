@@ -63,6 +63,7 @@ class LlamaCppEngine:
     parallel: bool = True
     _lltokenizer: "LLTokenizer | None" = field(default=None, init=False, repr=False)
     _letters: dict | None = field(default=None, init=False, repr=False)
+    _pieces: list[bytes] | None = field(default=None, init=False, repr=False)
 
     def sequences(self) -> list[KVSequence]:
         return self.held_sequences
@@ -116,8 +117,7 @@ class LlamaCppEngine:
             return ids[0]
         if self._letters is None:
             self._letters = {}
-            for token in range(self.llm.n_vocab()):
-                piece = self.llm.detokenize([token])
+            for token, piece in enumerate(self._piece_bytes()):
                 if len(piece) == 1 and b"A" <= piece <= b"Z":
                     self._letters.setdefault(piece.decode(), token)
         return self._letters.get(letter)
@@ -126,12 +126,19 @@ class LlamaCppEngine:
         """Every token's text (special tokens detokenize to nothing; a fragment of a
         multi-byte character is left out)."""
         pieces = []
-        for token in range(self.llm.n_vocab()):
+        for token, piece in enumerate(self._piece_bytes()):
             try:
-                pieces.append((token, self.llm.detokenize([token]).decode()))
+                pieces.append((token, piece.decode()))
             except UnicodeDecodeError:
                 continue
         return pieces
+
+    def _piece_bytes(self) -> list[bytes]:
+        """Every token's bytes, by id: detokenized once per load (a pass over the whole
+        vocabulary), shared by the letter lookup and the stop bias."""
+        if self._pieces is None:
+            self._pieces = [self.llm.detokenize([token]) for token in range(self.llm.n_vocab())]
+        return self._pieces
 
     def matcher(self, constraint: AnswerConstraint | None) -> TokenMatcher:
         """The decoding loop's matcher for this answer shape and option set (cheap:
