@@ -178,6 +178,11 @@ def _fmt(value, digits: int = 1) -> str:
     return str(value)
 
 
+def _setting(value) -> str:
+    """A setting as the run recorded it: rounding would show a stop bias of 0.75 as 0.8."""
+    return "-" if value is None else str(value)
+
+
 def difference_cell(row: dict, key: str) -> str:
     """A row's paired difference in ``key`` with its interval, starred when it excludes 0."""
     low, high = row[f"{key}_diff_ci_low"], row[f"{key}_diff_ci_high"]
@@ -190,7 +195,7 @@ def render_markdown(report: Report) -> str:
     header = ["run", *report.differing, "n", *(LABELS[k] for k in SHOWN), "code"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in report.rows:
-        cells = [row["run"], *(_fmt(row[k]) for k in report.differing), str(row["n"])]
+        cells = [row["run"], *(_setting(row[k]) for k in report.differing), str(row["n"])]
         for k in SHOWN:
             if k in INTERVAL_KEYS:
                 d = _digits(k)

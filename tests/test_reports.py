@@ -57,6 +57,15 @@ def test_runs_without_a_model_show_no_model_settings(runs):
     assert "| random | random | - |" in render_markdown(report)
 
 
+def test_a_setting_column_shows_the_value_as_recorded(runs):
+    report = build_report([runs["rule"], runs["random"]], samples=200, seed=0)
+    report.differing.append("stop_bias")
+    report.rows[0]["stop_bias"], report.rows[1]["stop_bias"] = 0.75, 0.0
+    header, _, *rows = [line.split(" | ") for line in render_markdown(report).splitlines()[:4]]
+    column = header.index("stop_bias")
+    assert [row[column] for row in rows] == ["0.75", "0.0"]
+
+
 def test_a_runs_interval_does_not_depend_on_the_other_runs_in_the_report(runs):
     keys = ("sr_ci_low", "sr_ci_high", "spl_ci_low", "spl_ci_high", "osr_ci_low", "osr_ci_high")
     alone = build_report([runs["random"]], samples=500, seed=3).rows[0]
