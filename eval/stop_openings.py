@@ -44,6 +44,7 @@ sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.identity import file_digest  # noqa: E402
+from mapgpt_local.llm.base import stop_label  # noqa: E402
 from mapgpt_local.navigator.expert import MOVE_OPENING, STOP_OPENING  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
@@ -144,7 +145,7 @@ def free_running(rows: list[dict], answers_file: Path, adapter_sha: str | None) 
     missing = [r["id"] for r in rows if r["id"] not in answers]
     if missing:
         raise SystemExit(f"{answers_file} has no answer for {len(missing)} of the rows (first {missing[0]})")
-    stops = {r["id"]: next(o.label for o in row_offered(r) if o.kind == "stop") for r in rows}
+    stops = {r["id"]: stop_label(row_offered(r)) for r in rows}
     return {i: (opens_with_stop(answers[i]["text"]), answers[i]["chosen"] == stops[i]) for i in stops}
 
 

@@ -170,17 +170,14 @@ def _digits(key: str) -> int:
     return 2 if key in TWO_DIGIT_KEYS else 1
 
 
-def _fmt(value, digits: int = 1) -> str:
+def _fmt(value, digits: int | None = 1) -> str:
+    """A cell; ``digits=None`` shows a value as recorded (a setting: rounding would
+    show a stop bias of 0.75 as 0.8)."""
     if value is None:
         return "-"
-    if isinstance(value, float):
+    if isinstance(value, float) and digits is not None:
         return f"{value:.{digits}f}"
     return str(value)
-
-
-def _setting(value) -> str:
-    """A setting as the run recorded it: rounding would show a stop bias of 0.75 as 0.8."""
-    return "-" if value is None else str(value)
 
 
 def difference_cell(row: dict, key: str) -> str:
@@ -195,7 +192,7 @@ def render_markdown(report: Report) -> str:
     header = ["run", *report.differing, "n", *(LABELS[k] for k in SHOWN), "code"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     for row in report.rows:
-        cells = [row["run"], *(_setting(row[k]) for k in report.differing), str(row["n"])]
+        cells = [row["run"], *(_fmt(row[k], digits=None) for k in report.differing), str(row["n"])]
         for k in SHOWN:
             if k in INTERVAL_KEYS:
                 d = _digits(k)

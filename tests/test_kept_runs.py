@@ -23,16 +23,22 @@ KEPT_FOLDERS = [KEPT, *CAPTIONS_FOLDERS, HELDOUT]
 RUNS = sorted(d for folder in KEPT_FOLDERS if folder.is_dir() for d in folder.glob("*/*") if has_episodes(d))
 WITH_CAPTIONS = [d for d in RUNS if d.parents[1] in (*CAPTIONS_FOLDERS, HELDOUT)]
 HELDOUT_RUNS = [d for d in RUNS if d.parents[1] == HELDOUT]
-HELDOUT_SCANS = {"JF19kD82Mey", "XcA2TqTSSAj", "ZMojNkEp431", "p5wJjkQkbXX"}  # the captions navigators' (README there)
+# the held-out rows pair with each other, so they share one selection: the scans the
+# shipped captions navigator held out of its training
+CAPTIONS_NAVIGATOR = REPO / "models" / "gemma3-270m-nav-captions-short" / "training.json"
+HELDOUT_SCANS = {s for d in json.loads(CAPTIONS_NAVIGATOR.read_text())["data"] for s in d["holdout_scans"]}
 
 
 def run_id(run_dir: Path) -> str:
     return f"{run_dir.parents[1].name}/{run_dir.parent.name}/{run_dir.name}"
 
 
+SHIPPED_ADAPTERS = {file_digest(p): p for p in sorted((REPO / "models").glob("*/adapter.gguf"))}
+
+
 def shipped_adapter(digest: str) -> Path | None:
     """The adapter under models/ with this sha256, if the repository ships it."""
-    return next((p for p in sorted((REPO / "models").glob("*/adapter.gguf")) if file_digest(p) == digest), None)
+    return SHIPPED_ADAPTERS.get(digest)
 
 
 def test_there_are_kept_runs():
