@@ -492,9 +492,7 @@ def compare(args) -> list[str]:
             sections += [f"Not started yet under `{args.runs_dir / task}`: {'; '.join(unstarted)}.", ""]
         if not dirs:
             continue
-        report = build_report(dirs, samples=2000, seed=0)
-        for row in report.rows:
-            row["run"] = labels.get(Path(row["path"]).name, row["run"])
+        report = build_report(dirs, labels=[labels[d.name] for d in dirs], samples=2000, seed=0)
         sections += [f"## {task.upper()} val-unseen, {args.sample} seeded episodes", "", render_markdown(report), ""]
         common = set(report.common)
         agreement = []
@@ -529,9 +527,7 @@ def runs_side_by_side(args) -> list[str]:
             sys.exit(f"{folder} holds no finished episodes ({PREDS})")
         dirs.append(folder)
         names[str(folder)] = name
-    report = build_report(dirs, samples=2000, seed=0)
-    for row in report.rows:
-        row["run"] = names.get(str(Path(row["path"])), row["run"])
+    report = build_report(dirs, labels=[names[str(d)] for d in dirs], samples=2000, seed=0)
     common = set(report.common)
     agreement, unlogged = [], []
     for d in dirs:

@@ -100,9 +100,7 @@ def main() -> int:
             labels[run_dir.name] = label
             metrics = json.loads((run_dir / "metrics.json").read_text())
             run_seconds += metrics.get("llm_calls", 0) * metrics.get("seconds_per_step", 0.0)
-        report = build_report(dirs, samples=2000, seed=0)
-        for row in report.rows:
-            row["run"] = labels.get(Path(row["path"]).name, row["run"])
+        report = build_report(dirs, labels=[labels[d.name] for d in dirs], samples=2000, seed=0)
         mapgpt_runs = [d for d in dirs if labels[d.name] in dict(GRID)]
         config = json.loads((mapgpt_runs[-1] / "config.json").read_text()) if mapgpt_runs else {}
         paper = PAPER.get(task, {})

@@ -117,10 +117,18 @@ class Report:
     notes: list[str] = field(default_factory=list)
 
 
-def build_report(run_dirs: list[Path], *, samples: int = 2000, seed: int = 0) -> Report:
+def build_report(run_dirs: list[Path], *, labels: list[str] | None = None, samples: int = 2000,
+                 seed: int = 0) -> Report:
+    """The runs side by side, paired on the episodes all of them finished; ``labels``
+    name the runs in the rows and notes (by default their folders' names)."""
     runs = [Run.load(d) for d in run_dirs]
-    labels = [r.label for r in runs]
-    if len(set(labels)) < len(labels):  # two folders of one name: label by position
+    if labels is not None:
+        if len(labels) != len(runs):
+            raise ValueError(f"{len(labels)} labels for {len(runs)} runs")
+        for r, label in zip(runs, labels):
+            r.label = label
+    names = [r.label for r in runs]
+    if len(set(names)) < len(names):  # two runs of one name: label by position
         for i, r in enumerate(runs):
             r.label = f"{i + 1}:{r.label}"
     order = list(runs[0].rows)

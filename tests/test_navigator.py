@@ -302,7 +302,8 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     assert done.returncode == 0, done.stderr
     text = out.read_text()
     assert text.startswith("# Two runs") and "| words |" in text and "| walk |" in text
-    assert "compared on the 4 episodes every run finished" in text
+    assert "compared on the 4 episodes every run finished (finished: words 6, walk 4)" in text
+    assert "differences are paired, per episode, against words;" in text  # the notes name runs as the rows do
     common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)

@@ -66,6 +66,16 @@ def test_a_setting_column_shows_the_value_as_recorded(runs):
     assert [row[column] for row in rows] == ["0.75", "0.0"]
 
 
+def test_labels_name_the_runs_in_rows_and_notes(runs):
+    report = build_report([runs["rule"], runs["random"]], labels=["the rule", "a random walk"], samples=200, seed=0)
+    assert [row["run"] for row in report.rows] == ["the rule", "a random walk"]
+    assert any("against the rule;" in note for note in report.notes), report.notes
+    twice = build_report([runs["rule"], runs["random"]], labels=["same", "same"], samples=200, seed=0)
+    assert [row["run"] for row in twice.rows] == ["1:same", "2:same"]
+    with pytest.raises(ValueError, match="1 labels for 2 runs"):
+        build_report([runs["rule"], runs["random"]], labels=["one"], samples=200, seed=0)
+
+
 def test_a_runs_interval_does_not_depend_on_the_other_runs_in_the_report(runs):
     keys = ("sr_ci_low", "sr_ci_high", "spl_ci_low", "spl_ci_high", "osr_ci_low", "osr_ci_high")
     alone = build_report([runs["random"]], samples=500, seed=3).rows[0]
