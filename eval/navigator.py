@@ -520,22 +520,21 @@ def compare(args) -> list[str]:
 def runs_side_by_side(args) -> list[str]:
     """Finished runs (``--run NAME=DIR``) through ``mapgpt-local report``, paired on the
     episodes all of them finished, and each one's share of expert decisions there."""
-    dirs, names = [], {}
+    runs = []  # (name, folder) in the order given: a folder named twice keeps both names
     for name, folder in args.run:
         folder = folder or Path(name)
         if not has_episodes(folder):
             sys.exit(f"{folder} holds no finished episodes ({PREDS})")
-        dirs.append(folder)
-        names[str(folder)] = name
-    report = build_report(dirs, labels=[names[str(d)] for d in dirs], samples=2000, seed=0)
+        runs.append((name, folder))
+    report = build_report([folder for _, folder in runs], labels=[name for name, _ in runs], samples=2000, seed=0)
     common = set(report.common)
     agreement, unlogged = [], []
-    for d in dirs:
-        choices = [c for c in run_choices(d, args.runs_data_dir) if c.instr_id in common]
+    for name, folder in runs:
+        choices = [c for c in run_choices(folder, args.runs_data_dir) if c.instr_id in common]
         if choices:
-            agreement.append(f"| {names[str(d)]} | {choice_cells(choices)} |")
+            agreement.append(f"| {name} | {choice_cells(choices)} |")
         else:  # a random walk or the oracle keeps no step records
-            unlogged.append(names[str(d)])
+            unlogged.append(name)
     sections = [render_markdown(report), ""]
     if agreement:
         sections += [f"Decisions that were the expert's on the same {len(common)} episodes, beside a uniformly random "

@@ -1,8 +1,14 @@
-"""Errors a user can act on: each names the file, field or id at fault."""
+"""Errors a user can act on: each names the file, field or id at fault.
+
+The convention: what a user gave (a file, a flag, an id, a model) raises a
+MapGPTError, which the command line prints as one line and exits 2 on; a function
+called wrongly by code (a list of the wrong length, an unknown keyword value) raises
+Python's own ValueError or TypeError, as the standard library does: that is a bug to
+fix in the caller, and its traceback is what its author needs."""
 
 
 class MapGPTError(Exception):
-    """Base class for every error this package raises on purpose."""
+    """Base class of the errors a user can act on (see the module's convention)."""
 
 
 class DataError(MapGPTError):

@@ -27,13 +27,11 @@ HELDOUT_RUNS = [d for d in RUNS if d.parents[1] == HELDOUT]
 # shipped captions navigator held out of its training
 CAPTIONS_NAVIGATOR = REPO / "models" / "gemma3-270m-nav-captions-short" / "training.json"
 HELDOUT_SCANS = {s for d in json.loads(CAPTIONS_NAVIGATOR.read_text())["data"] for s in d["holdout_scans"]}
+SHIPPED_ADAPTERS = {file_digest(p): p for p in sorted((REPO / "models").glob("*/adapter.gguf"))}
 
 
 def run_id(run_dir: Path) -> str:
     return f"{run_dir.parents[1].name}/{run_dir.parent.name}/{run_dir.name}"
-
-
-SHIPPED_ADAPTERS = {file_digest(p): p for p in sorted((REPO / "models").glob("*/adapter.gguf"))}
 
 
 def shipped_adapter(digest: str) -> Path | None:

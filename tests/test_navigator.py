@@ -297,16 +297,17 @@ def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     assert cli("run", "--agent", "random", "--output", walk, "--limit", "4", "--quiet") == 0
     out = tmp_path / "runs.md"
     done = subprocess.run([sys.executable, str(REPO / "eval" / "navigator.py"), "runs", "--run", f"words={rule}",
-                           f"walk={walk}", "--title", "Two runs", "--output", str(out)],
+                           f"walk={walk}", f"again={rule}", "--title", "Two runs", "--output", str(out)],
                           capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     text = out.read_text()
     assert text.startswith("# Two runs") and "| words |" in text and "| walk |" in text
-    assert "compared on the 4 episodes every run finished (finished: words 6, walk 4)" in text
+    assert "compared on the 4 episodes every run finished (finished: words 6, walk 4, again 6)" in text
     assert "differences are paired, per episode, against words;" in text  # the notes name runs as the rows do
     common = {json.loads(line)["instr_id"] for line in (walk / "preds.jsonl").open()}
     mine = [c for c in run_choices(rule) if c.instr_id in common]
     share = 100 * sum(c.expert for c in mine) / sum(c.decisions for c in mine)
+    assert f"| again | {share:.1f} [" in text  # one folder under two names keeps both
     assert f"| words | {share:.1f} [" in text and "| Thought's move taken % | Thought's move the expert's % (by chance) |" in text
     assert "\n| walk |  |" not in text  # a random walk logs no decisions: named, not a blank row
     assert "Not in the decisions table (no step records to score): walk." in text
