@@ -416,9 +416,10 @@ def curve(args) -> list[str]:
         paired = [f"Paired with {', '.join(f'`{d}`' for d in args.paired_with)} (`mapgpt-local report` of these "
                   f"runs in step order, differences against the first):", "", render_markdown(report), ""]
     weight = settings.get("decision_weight", 1.0)
+    answer_only = "" if settings.get("prompt_gradient", True) else ", gradient through the answer tokens only"
     return [cost, "", f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
             f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
-            f"rank {settings['rank']}, variant {settings['variant']}, decision weight {weight:g}).", "",
+            f"rank {settings['rank']}, variant {settings['variant']}, decision weight {weight:g}{answer_only}).", "",
             "Expert's choice: the share of all decisions that took an option as short to the goal as the "
             "expert's (stop only at the goal), interval over episodes; by chance: what a uniformly random pick "
             "among the same options would get in the same states. Choice-token loss and letter right: on "

@@ -89,8 +89,12 @@ def test_bench_shared_cores():
 def test_bench_train():
     require("torch", "transformers", "peft", "gguf", extra="train")
     figures = last_json(script("bench_train.py", "--steps", "1", "--batch", "1", "--precisions", "float32",
-                               "--threads", "2"))
+                               "--gradients", "prompt,answer", "--threads", "2"))
     assert figures["float32"]["samples_per_hour"] > 0 and isinstance(figures["native_bfloat16"], bool)
+    # the same first batch from the same adapter: the same loss by either gradient
+    answer_only = figures["float32, answer only"]
+    assert answer_only["samples_per_hour"] > 0
+    assert answer_only["losses"][0] == pytest.approx(figures["float32"]["losses"][0], abs=2e-4)
 
 
 @pytest.mark.llama

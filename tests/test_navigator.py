@@ -697,6 +697,62 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g1, g5))
 
 
+def test_answer_only_gradient_keeps_the_losses_and_stops_at_the_prompt(tiny, tmp_path):
+    """Without the prompt's gradient the losses are the default's, and the gradient is
+    the one of the answer tokens read against the prompt's cache taken as constant
+    (a full forward of the peft model, written here independently), which is not the
+    default's; the setting is part of a run's identity."""
+    import inspect
+
+    import torch
+
+    from mapgpt_local.navigator.adapter import attach_lora, trainable
+    from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.samples import encode, load_rows
+    from mapgpt_local.navigator.settings import check_settings, settings_for
+
+    model_dir, data = tiny
+    model, engine = _load(model_dir)
+    samples = encode(load_rows(data / "train.jsonl", "map")[:2], engine)
+    assert all(len(s.prompt) - 1 > shared_prefix(samples) for s in samples)
+    settings = settings_for(data / "train.jsonl", Path(model_dir), rank=4)
+    torch.manual_seed(0)
+    model = attach_lora(model, settings)
+    with torch.no_grad():  # a nonzero adapter, so every LoRA weight has a gradient
+        for p in trainable(model):
+            p.normal_(0, 0.05)
+
+    def grads(**kwargs):
+        got = AnswerLoss(model, **kwargs).batch(samples, backward=True)
+        out = [p.grad.clone() for p in trainable(model)]
+        model.zero_grad(set_to_none=True)
+        return got, out
+
+    full, g_full = grads()
+    answer, g_answer = grads(prompt_gradient=False)
+    assert answer.loss == pytest.approx(full.loss, rel=1e-5) and answer.tokens == full.tokens
+    assert answer.decision_loss == pytest.approx(full.decision_loss, rel=1e-5)
+    assert answer.actions_right == full.actions_right
+    total = sum(len(s.target) for s in samples)
+    # the cache keyword was renamed in transformers 5
+    keyword = "cache" if "cache" in inspect.signature(model.get_base_model().forward).parameters else "past_key_values"
+    for s in samples:
+        with torch.no_grad():
+            out = model(input_ids=torch.tensor([list(s.prompt[:-1])]), use_cache=True)
+        cache = out.get("cache") or out.get("past_key_values")
+        logits = model(input_ids=torch.tensor([[s.prompt[-1], *s.target[:-1]]]), **{keyword: cache}).logits[0]
+        (torch.nn.functional.cross_entropy(logits, torch.tensor(s.target), reduction="sum") / total).backward()
+    g_want = [p.grad.clone() for p in trainable(model)]
+    model.zero_grad(set_to_none=True)
+    assert all(torch.allclose(a, b, rtol=1e-3, atol=1e-7) for a, b in zip(g_answer, g_want))
+    assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-7) for a, b in zip(g_answer, g_full))
+
+    check_settings(tmp_path / "run", settings)
+    with pytest.raises(MapGPTError, match="prompt_gradient"):
+        check_settings(tmp_path / "run", settings_for(data / "train.jsonl", Path(model_dir), rank=4,
+                                                      prompt_gradient=False))
+
+
 def test_precision_auto_reads_the_cpu_flags_and_keeps_a_resumed_runs(tmp_path):
     from mapgpt_local.navigator.precision import choose_precision, cpu_flags
 

@@ -61,6 +61,10 @@ def add_commands(sub) -> dict:
     tr.add_argument("--decision-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
                     help="loss weight of the tokens that make the choice (the chosen place's number, the action "
                          "letter); every other answer token weighs 1")
+    tr.add_argument("--no-prompt-gradient", dest="prompt_gradient", action="store_false",
+                    help="evaluate each row's prompt without gradient, so only the answer tokens carry it: "
+                         "another training (the adapter is not trained through the prompt's positions), "
+                         "with a backward pass over the answer only")
     tr.add_argument("--seed", type=SEED, default=0)
     tr.add_argument("--checkpoint-every", type=POSITIVE, default=25, help="steps between checkpoints (and validations)")
     tr.add_argument("--val-rows", type=bounded(int, 0), default=16, help="held-out rows for the validation loss")
@@ -154,7 +158,8 @@ def cmd_train(args) -> int:
     settings = settings_for(data, path, init_adapter=args.init_adapter, variant=args.variant,
                                      seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                                      rank=args.rank, alpha=args.alpha, precision=precision,
-                                     max_rows=args.max_rows, decision_weight=args.decision_weight)
+                                     max_rows=args.max_rows, decision_weight=args.decision_weight,
+                                     prompt_gradient=args.prompt_gradient)
     check_settings(args.output, settings)  # a mismatch is refused before the model loads
     set_threads(args.threads)
     model, engine = hf.load_for_training(spec)

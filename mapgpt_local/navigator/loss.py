@@ -5,7 +5,15 @@ The loss is the answer tokens' cross-entropy only, and the output layer (most of
 small model's weights: Gemma 3's 262k rows) is applied only at those positions.
 Of an answer's ~80 tokens only a few make the choice (the chosen place's number and
 the action letter; the rest mostly restate the instruction): ``decision_weight``
-scales their share of the loss."""
+scales their share of the loss.
+
+Without ``prompt_gradient`` each row's whole prompt is evaluated without gradient too,
+and only the answer tokens carry it: the prompt is still read through the adapter, but
+the gradient does not reach the adapter through the prompt's positions (it learns what
+the answer makes of the prompt, not how the prompt is encoded). That is another
+training, not a faster equal one: its losses are the same, its gradients are not; its
+backward pass runs over the ~70 answer tokens instead of those and the ~800 of the
+prompt's own part."""
 
 from __future__ import annotations
 
@@ -35,7 +43,8 @@ class AnswerLoss:
     """Cross-entropy of the answer tokens of a batch, with the shared prefix's cache
     computed once without gradient."""
 
-    def __init__(self, model, precision: str = "float32", decision_weight: float = 1.0):
+    def __init__(self, model, precision: str = "float32", decision_weight: float = 1.0,
+                 prompt_gradient: bool = True):
         import torch
 
         self.torch = torch
@@ -46,6 +55,7 @@ class AnswerLoss:
         self.softcap = getattr(inner.config, "final_logit_softcapping", None)
         self.precision = precision
         self.decision_weight = decision_weight
+        self.prompt_gradient = prompt_gradient
         # the cache keyword was renamed in transformers 5
         self.cache_kwarg = "cache" if "cache" in inspect.signature(self.decoder.forward).parameters else "past_key_values"
 
@@ -81,12 +91,19 @@ class AnswerLoss:
         # 2 CPU cores (eval/bench_train.py --variant no-map)
         for s in samples:
             full = list(s.prompt) + list(s.target)
-            ids = torch.tensor([full[p:-1]])
             cache = copy.deepcopy(prefix_cache) if prefix_cache is not None else None
+            start = p
+            if not self.prompt_gradient and len(s.prompt) - 1 > p:
+                start = len(s.prompt) - 1
+                with torch.no_grad(), self._autocast():
+                    out = self.decoder(input_ids=torch.tensor([full[p:start]]), use_cache=True,
+                                       **{self.cache_kwarg: cache})
+                    cache = out.get("cache") or out.get("past_key_values")
+            ids = torch.tensor([full[start:-1]])
             with torch.set_grad_enabled(backward), self._autocast():
                 hidden = self.decoder(input_ids=ids, use_cache=cache is not None,
                                       **{self.cache_kwarg: cache}).last_hidden_state[0]
-                first = len(s.prompt) - 1 - p
+                first = len(s.prompt) - 1 - start
                 logits = self._logits(hidden[first:])
                 target = torch.tensor(s.target)
                 per_token = torch.nn.functional.cross_entropy(logits, target, reduction="none")

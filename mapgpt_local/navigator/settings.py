@@ -33,6 +33,7 @@ class TrainSettings:
     precision: str = "bfloat16"  # CPU autocast, or float32
     max_rows: int | None = None
     decision_weight: float = 1.0  # the loss weight of the choice's tokens (decision_spans), the rest 1
+    prompt_gradient: bool = True  # False: only the answer tokens carry the gradient (loss.AnswerLoss)
     init_adapter: str | None = None  # the LoRA the training starts from (a peft folder or a LoRA GGUF), else peft's init
     init_sha256: str | None = None
 

@@ -47,7 +47,7 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     if start is not None:
         load_initial_lora(model, start, settings.init_adapter)
     optimizer = torch.optim.AdamW(trainable(model), lr=settings.lr, weight_decay=0.0)
-    loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight)
+    loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight, settings.prompt_gradient)
     step, history = 0, History()
     if resumed is not None:
         state, history = resumed
