@@ -87,8 +87,8 @@ def main() -> int:
             losses.append(got.loss / got.tokens)
         per_step = sum(seconds[1:]) / max(1, len(seconds) - 1) if len(seconds) > 1 else seconds[0]
         figures[name] = {"seconds_per_step": round(per_step, 2),
-                              "samples_per_hour": round(3600 * args.batch / per_step, 1),
-                              "losses": [round(x, 4) for x in losses]}
+                         "samples_per_hour": round(3600 * args.batch / per_step, 1),
+                         "losses": [round(x, 4) for x in losses]}
         print(f"{name:>21}: {per_step:.2f} s per step of {args.batch} rows = "
               f"{3600 * args.batch / per_step:.0f} samples/h; losses {', '.join(f'{x:.3f}' for x in losses)}")
         model = peft_model.unload()  # the base model back, without this adapter

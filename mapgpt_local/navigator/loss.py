@@ -12,8 +12,8 @@ and only the answer tokens carry it: the prompt is still read through the adapte
 the gradient does not reach the adapter through the prompt's positions (it learns what
 the answer makes of the prompt, not how the prompt is encoded). That is another
 training, not a faster equal one: its losses are the same, its gradients are not; its
-backward pass runs over the ~70 answer tokens instead of those and the ~800 of the
-prompt's own part."""
+backward pass runs over the ~70 answer tokens instead of those and the row's own part
+of the prompt (~470 tokens past the shared prefix on the captions rows)."""
 
 from __future__ import annotations
 
