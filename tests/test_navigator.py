@@ -644,6 +644,23 @@ def test_decision_spans_are_the_chosen_place_and_the_action_letter():
     assert tokens_in([(0, 3), (3, 5), (5, 9)], [(4, 6)]) == (1, 2)
 
 
+def _random_lora(model, model_dir, data):
+    """``model`` with a seeded rank-4 LoRA of random nonzero weights (so every LoRA
+    weight has a gradient), and the settings it was made with."""
+    import torch
+
+    from mapgpt_local.navigator.adapter import attach_lora, trainable
+    from mapgpt_local.navigator.settings import settings_for
+
+    settings = settings_for(data / "train.jsonl", Path(model_dir), rank=4)
+    torch.manual_seed(0)
+    model = attach_lora(model, settings)
+    with torch.no_grad():
+        for p in trainable(model):
+            p.normal_(0, 0.05)
+    return model, settings
+
+
 def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     """The choice's tokens are the place number and the letter, their summed loss is
     the full forward's there, the teacher-forced action accuracy counts the rows whose
@@ -651,10 +668,9 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     (grad sum_all + (W-1) grad sum_choice) / (T + (W-1) D), from the gradients at 1 and 3."""
     import torch
 
+    from mapgpt_local.navigator.adapter import trainable
     from mapgpt_local.navigator.loss import AnswerLoss
-    from mapgpt_local.navigator.adapter import attach_lora, trainable
     from mapgpt_local.navigator.samples import encode, load_rows
-    from mapgpt_local.navigator.settings import settings_for
 
     model_dir, data = tiny
     model, engine = _load(model_dir)
@@ -664,12 +680,7 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
         assert engine.tokenizer.decode([s.target[i] for i in s.action]).strip() == row["target"].rsplit("Action: ", 1)[1]
         place = re.search(r"Place (\d+)", row["target"]).group(1)
         assert place in engine.tokenizer.decode([s.target[i] for i in s.decision if i not in s.action])
-    settings = settings_for(data / "train.jsonl", Path(model_dir), rank=4)
-    torch.manual_seed(0)
-    model = attach_lora(model, settings)
-    with torch.no_grad():  # a nonzero adapter, so every LoRA weight has a gradient
-        for p in trainable(model):
-            p.normal_(0, 0.05)
+    model, _ = _random_lora(model, model_dir, data)
 
     def grads(weight):
         got = AnswerLoss(model, decision_weight=weight).batch(samples, backward=True)
@@ -706,7 +717,7 @@ def test_answer_only_gradient_keeps_the_losses_and_stops_at_the_prompt(tiny, tmp
 
     import torch
 
-    from mapgpt_local.navigator.adapter import attach_lora, trainable
+    from mapgpt_local.navigator.adapter import trainable
     from mapgpt_local.navigator.loss import AnswerLoss
     from mapgpt_local.navigator.samples import encode, load_rows
     from mapgpt_local.navigator.settings import check_settings, settings_for
@@ -715,12 +726,7 @@ def test_answer_only_gradient_keeps_the_losses_and_stops_at_the_prompt(tiny, tmp
     model, engine = _load(model_dir)
     samples = encode(load_rows(data / "train.jsonl", "map")[:2], engine)
     assert all(len(s.prompt) - 1 > shared_prefix(samples) for s in samples)
-    settings = settings_for(data / "train.jsonl", Path(model_dir), rank=4)
-    torch.manual_seed(0)
-    model = attach_lora(model, settings)
-    with torch.no_grad():  # a nonzero adapter, so every LoRA weight has a gradient
-        for p in trainable(model):
-            p.normal_(0, 0.05)
+    model, settings = _random_lora(model, model_dir, data)
 
     def grads(**kwargs):
         got = AnswerLoss(model, **kwargs).batch(samples, backward=True)
