@@ -74,17 +74,21 @@ class AnswerLoss:
             w[list(sample.decision)] = self.decision_weight
         return w
 
+    def _read_without_gradient(self, ids: list[int], cache=None):
+        """The decoder's cache after reading ``ids`` (past ``cache``, when given),
+        with no gradient through them."""
+        kwargs = {self.cache_kwarg: cache} if cache is not None else {}
+        with self.torch.no_grad(), self._autocast():
+            out = self.decoder(input_ids=self.torch.tensor([ids]), use_cache=True, **kwargs)
+        return out.get("cache") or out.get("past_key_values")
+
     def batch(self, samples: list[Sample], *, backward: bool) -> BatchLoss:
         """The batch's summed losses; with ``backward`` the gradients of the weighted
         token-mean loss are accumulated into the model."""
         torch = self.torch
         total_weight = float(sum(self._weights(s).sum() for s in samples))
         p = shared_prefix(samples)
-        prefix_cache = None
-        if p > 0:
-            with torch.no_grad(), self._autocast():
-                out = self.decoder(input_ids=torch.tensor([samples[0].prompt[:p]]), use_cache=True)
-                prefix_cache = out.get("cache") or out.get("past_key_values")
+        prefix_cache = self._read_without_gradient(samples[0].prompt[:p]) if p > 0 else None
         result = BatchLoss(rows=len(samples))
         # the rows' tails run one at a time on purpose: as one right-padded batch they
         # gave the same losses but took 20.3 s instead of 16.1 s a step of 8 rows on
@@ -95,10 +99,7 @@ class AnswerLoss:
             start = p
             if not self.prompt_gradient and len(s.prompt) - 1 > p:
                 start = len(s.prompt) - 1
-                with torch.no_grad(), self._autocast():
-                    out = self.decoder(input_ids=torch.tensor([full[p:start]]), use_cache=True,
-                                       **{self.cache_kwarg: cache})
-                    cache = out.get("cache") or out.get("past_key_values")
+                cache = self._read_without_gradient(full[p:start], cache)
             ids = torch.tensor([full[start:-1]])
             with torch.set_grad_enabled(backward), self._autocast():
                 hidden = self.decoder(input_ids=ids, use_cache=cache is not None,
