@@ -181,19 +181,41 @@ def row_offered(row: dict) -> list[OfferedOption]:
     return _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
 
 
-def thought_figures(rows: list[dict], answers: list[dict]) -> tuple[int, float, int]:
-    """(answers whose Thought names its move as the expert's texts do, ``thought_labels``:
-    of those, how many name the expert's option, and how many give the letter of the
-    option they name)."""
-    named = right = agree = 0
+def thought_figures(rows: list[dict], answers: list[dict]) -> dict[str, list[float]]:
+    """One value per state: ``names`` (1 where the answer's Thought names its move as the
+    expert's texts do, ``thought_labels``), ``right`` (the share of the named move that is
+    the expert's option) and ``agree`` (1 where the letter is the named move's); the
+    last two are 0 where nothing is named."""
+    figures = {"names": [], "right": [], "agree": []}
     for row, answer in zip(rows, answers):
         said = thought_labels(answer["text"], row_offered(row))
-        if said is None:
-            continue
-        named += 1
-        right += named_share(said, frozenset({answer["expert"]}))
-        agree += answer["chosen"] in said
-    return named, right, agree
+        figures["names"].append(float(said is not None))
+        figures["right"].append(0.0 if said is None else float(named_share(said, frozenset({answer["expert"]}))))
+        figures["agree"].append(float(said is not None and answer["chosen"] in said))
+    return figures
+
+
+def ratio_cells(part, whole, idx, reference=None) -> tuple[str, str]:
+    """Table cells of ``sum(part) / sum(whole)`` over states (a share among the states
+    ``whole`` counts) in % with a 95% interval over the state resamples ``idx``, and
+    its difference to ``reference`` (a ``(part, whole)`` of the same states; empty
+    without one), resampled together so the two are paired by state."""
+    import numpy as np
+
+    def shares(p, w):
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return 100 * p[idx].sum(axis=1) / w[idx].sum(axis=1)
+
+    if whole.sum() == 0:
+        return "", ""
+    point = 100 * part.sum() / whole.sum()
+    low, high = np.nanpercentile(shares(part, whole), [2.5, 97.5])
+    cell = f"{point:.1f}% [{low:.1f}, {high:.1f}]"
+    if reference is None or reference[1].sum() == 0:
+        return cell, ""
+    d = shares(part, whole) - shares(*reference)
+    dl, dh = np.nanpercentile(d, [2.5, 97.5])
+    return cell, f"{point - 100 * reference[0].sum() / reference[1].sum():+.1f} [{dl:+.1f}, {dh:+.1f}]"
 
 
 def stop_figures(rows: list[dict], answers: list[dict]) -> dict:
@@ -304,18 +326,24 @@ def states(args) -> list[str]:
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
     first = np.array([r["chosen"] == r["expert"] for r in results[named[0][0]]], float)
     table = ["| adapter | expert's choice % [95%] | paired difference to the first [95%] | Thought names a place "
-             "| ... the expert's | ... and the letter is its | s/decision |",
-             "|---|---|---|---|---|---|---|"]
+             "| ... the expert's [95%] | ... and the letter is its [95%] | paired difference to the first [95%] "
+             "| s/decision |",
+             "|---|---|---|---|---|---|---|---|"]
+    thoughts = {name: {k: np.array(v) for k, v in thought_figures(rows, results[name]).items()} for name, _ in named}
+    lead = thoughts[named[0][0]]
     for name, path in named:
         hits = np.array([r["chosen"] == r["expert"] for r in results[name]], float)
-        share_cell, diff = share_cells(hits, None if name == named[0][0] else first, idx)
+        is_first = name == named[0][0]
+        share_cell, diff = share_cells(hits, None if is_first else first, idx)
         seconds = np.mean([r["seconds"] for r in results[name]])
-        named_n, right, agree = thought_figures(rows, results[name])
-        share = (lambda k: f"{100 * k / named_n:.1f}%") if named_n else (lambda k: "")
+        t = thoughts[name]
+        right, _ = ratio_cells(t["right"], t["names"], idx)
+        agree, agree_diff = ratio_cells(t["agree"], t["names"], idx,
+                                        None if is_first else (lead["agree"], lead["names"]))
         flags = f", `{shlex.join(own[name])}`" if name in own else ""
-        table.append(f"| {name} (`{path or 'no adapter'}`{flags}) | {share_cell} | "
-                     f"{diff} | {100 * named_n / len(rows):.0f}% | {share(right)} | {share(agree)} | {seconds:.2f} |")
-    table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | |")
+        table.append(f"| {name} (`{path or 'no adapter'}`{flags}) | {share_cell} | {diff} | "
+                     f"{100 * t['names'].mean():.0f}% | {right} | {agree} | {agree_diff} | {seconds:.2f} |")
+    table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | | |")
     split = {name: stop_figures(rows, results[name]) for name, _ in named}
     reference = np.array(split[named[0][0]]["on_moves"])
     move_idx = resample_indices(len(reference), 2000, 0)
@@ -329,10 +357,12 @@ def states(args) -> list[str]:
                      f"{len(hits)} | {share_cell} | {diff} |")
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
-            f"`{shlex.join(args.extra)}` (an adapter's own after its file). Expert's choice: the answer's action is the row's label. The last "
-            f"three columns read the answer's Thought where it names its move ({THOUGHT_MOVE_WORDS}): how "
+            f"`{shlex.join(args.extra)}` (an adapter's own after its file). Expert's choice: the answer's action is the row's label. The "
+            f"Thought columns read the answer's Thought where it names its move ({THOUGHT_MOVE_WORDS}): how "
             "often it does, how often that move is the expert's, and how often the action letter is that "
-            "move's (the model acting on what it wrote).", "", *table, "",
+            "move's (the model acting on what it wrote), the last two among the answers that name one, their "
+            "intervals over resamples of the states (each adapter's share among its own naming answers in "
+            "the same resample, so the difference is paired by state).", "", *table, "",
             "The same answers apart by what the expert does: stop (where it stops, and where the answer "
             "stops instead of moving) or move (the expert's choice on the states where it moves; intervals "
             "over those states):", "", *apart, ""]

@@ -289,6 +289,34 @@ def test_states_split_stops_from_moves():
     assert got == {"expert_stops": 2, "stopped_there": 1, "stopped_early": 1, "on_moves": [0.0, 1.0, 1.0]}
 
 
+def test_states_thought_columns_count_only_answers_that_name_a_move():
+    """The Thought columns: a share among the answers whose Thought names a move, its
+    interval over resampled states, and a difference to the first adapter paired by
+    state (nothing to compare is an empty cell, not a zero)."""
+    import numpy as np
+
+    navigator = load_navigator_script()
+    row = {"messages": [{"role": "user", "content": "Instruction: x\nAction options (step 1): "
+                         "['A. stop', 'B. go forward to Place 1: <a hall>', 'C. turn left to Place 2: <a door>']"}]}
+    answers = [{"expert": "B", "chosen": "B", "text": "Thought: Next: 'x'. So I go forward to Place 1: <a hall>."},
+               {"expert": "B", "chosen": "C", "text": "Thought: Next: 'x'. So I go forward to Place 1: <a hall>."},
+               {"expert": "C", "chosen": "C", "text": "Thought: Next: 'x'. So I turn left to Place 2: <a door>."},
+               {"expert": "A", "chosen": "A", "text": "Thought: I have followed the whole instruction."}]
+    got = navigator.thought_figures([row] * 4, answers)
+    assert got == {"names": [1.0, 1.0, 1.0, 0.0], "right": [1.0, 1.0, 1.0, 0.0], "agree": [1.0, 0.0, 1.0, 0.0]}
+    agree, names = np.array(got["agree"]), np.array(got["names"])
+    idx = navigator.resample_indices(4, 500, 0)
+    cell, diff = navigator.ratio_cells(agree, names, idx)
+    assert cell.startswith("66.7% [") and diff == ""
+    low, high = (float(v) for v in cell[cell.index("[") + 1:-1].split(", "))
+    assert 0 <= low < 66.7 < high <= 100
+    assert navigator.ratio_cells(agree, names, idx, (agree, names))[1] == "+0.0 [+0.0, +0.0]"
+    always = np.array([1.0, 1.0, 1.0, 0.0])
+    _, better = navigator.ratio_cells(always, names, idx, (agree, names))
+    assert better.startswith("+33.3 [+0.0, ")
+    assert navigator.ratio_cells(np.zeros(4), np.zeros(4), idx) == ("", "")
+
+
 def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     from mapgpt_local.navigator.agreement import run_choices
 
