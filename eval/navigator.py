@@ -209,12 +209,12 @@ def ratio_cells(part, whole, idx, reference=None) -> tuple[str, str]:
     if whole.sum() == 0:
         return "", ""
     point = 100 * part.sum() / whole.sum()
-    low, high = np.nanpercentile(shares(part, whole), [2.5, 97.5])
+    resampled = shares(part, whole)
+    low, high = np.nanpercentile(resampled, [2.5, 97.5])
     cell = f"{point:.1f}% [{low:.1f}, {high:.1f}]"
     if reference is None or reference[1].sum() == 0:
         return cell, ""
-    d = shares(part, whole) - shares(*reference)
-    dl, dh = np.nanpercentile(d, [2.5, 97.5])
+    dl, dh = np.nanpercentile(resampled - shares(*reference), [2.5, 97.5])
     return cell, f"{point - 100 * reference[0].sum() / reference[1].sum():+.1f} [{dl:+.1f}, {dh:+.1f}]"
 
 
