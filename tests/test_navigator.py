@@ -92,6 +92,35 @@ def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
         expert_answer(None, None, "", [], thought_style="long")
 
 
+def test_a_seen_first_thought_writes_the_observation_before_the_move(tmp_path):
+    """--expert-thought seen-first: the short Thought's rows with the chosen option's
+    observation moved before its direction and place; the Thought still names the same
+    move, and the clause, distance, plan and action are the short Thought's."""
+    from mapgpt_local.navigator.agreement import thought_move
+    from mapgpt_local.navigator.expert import split_observation
+
+    assert split_observation("go forward to Place 4: <a hall>, which also includes <a lamp>") == (
+        "go forward to Place 4", "<a hall>, which also includes <a lamp>")
+    assert split_observation("stop") == ("stop", "")
+    short = make_demo_data(tmp_path / "short", "--variants", "map", "--expert-thought", "short")
+    seen = make_demo_data(tmp_path / "seen", "--variants", "map", "--expert-thought", "seen-first")
+    assert len(short) == len(seen) > 21
+    n_moved = 0
+    for a, b in zip(short, seen):
+        assert (a["id"], a["messages"], a["executed"]) == (b["id"], b["messages"], b["executed"])
+        sa, sb = parse_answer(a["target"], list(a["labels"])), parse_answer(b["target"], list(b["labels"]))
+        assert (sa.action, sa.distance, sa.planning) == (sb.action, sb.distance, sb.planning)
+        assert thought_move(a["target"]) == thought_move(b["target"])
+        found = re.fullmatch(r"(Next: '.*'\.) So I (.*?): (<.*>)\.", sa.thought)
+        if found:
+            n_moved += 1
+            assert sb.thought == f"{found.group(1)} I see {found.group(3)}. So I {found.group(2)}."
+        else:
+            assert sb.thought == sa.thought
+    assert n_moved > 21
+    assert json.loads((tmp_path / "seen" / "summary.json").read_text())["settings"]["expert_thought"] == "seen-first"
+
+
 def _subparser(parser, name):
     import argparse
 

@@ -27,9 +27,10 @@ def add_commands(sub) -> dict:
     make.add_argument("--holdout-scans", type=bounded(int, 0), default=0,
                       help="K seeded scans whose states go to heldout.jsonl (validation) instead of train.jsonl")
     # the styles of navigator.expert.THOUGHT_STYLES, spelt out so the CLI starts without the graph code
-    make.add_argument("--expert-thought", choices=("full", "short"), default="full",
-                      help="the expert's Thought: full (what is done, what comes next, the move) or short "
-                           "(what comes next and the move)")
+    make.add_argument("--expert-thought", choices=("full", "short", "seen-first"), default="full",
+                      help="the expert's Thought: full (what is done, what comes next, the move), short "
+                           "(what comes next and the move) or seen-first (short, the chosen option's "
+                           "observation before its direction and place)")
     make.add_argument("--max-actions", type=POSITIVE, default=15)
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     add_agent_args(make.add_argument_group("MapGPT agent (as run; the backend's model sizes the prompts)"))

@@ -112,7 +112,14 @@ def planned_move(option: OfferedOption, use_map: bool) -> str:
     return text
 
 
-THOUGHT_STYLES = ("full", "short")
+THOUGHT_STYLES = ("full", "short", "seen-first")
+
+
+def split_observation(move: str) -> tuple[str, str]:
+    """``go forward to Place 4: <a hall>`` as (``go forward to Place 4``, ``<a hall>``);
+    a move with no observation as (move, "")."""
+    head, sep, seen = move.partition(": ")
+    return (head, seen) if sep and seen.startswith("<") else (move, "")
 
 
 def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption],
@@ -121,14 +128,18 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
     """The answer at ``here``; ``chosen`` (default: the expert's option) is the option
     the texts argue for, so a deliberate detour can be written in the same voice.
     ``thought_style`` ``short`` leaves out the Thought's account of what is done (the
-    clause that comes next and the move stay)."""
+    clause that comes next and the move stay); ``seen-first`` is ``short`` with the
+    chosen option's observation written before its direction and place (``Next: '...'.
+    I see <a hall>. So I go forward to Place 4.``), so the answer's first words that
+    differ between options are the observation a clause is matched with, not the
+    direction word."""
     if thought_style not in THOUGHT_STYLES:
         raise ValueError(f"thought_style must be one of {', '.join(THOUGHT_STYLES)}, not {thought_style!r}")
     chosen = chosen or expert_option(graph, episode, here, options)
     clauses = instruction_clauses(episode.instruction)
     done = clauses_done(len(clauses), progress_along(graph, episode, here))
     distance = graph.distance(here, episode.goal)
-    if thought_style == "short":
+    if thought_style in ("short", "seen-first"):
         progress = ""
     elif done == 0:
         progress = "I have just started, nothing of the instruction is done yet. "
@@ -144,7 +155,12 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
             planning = f"{planned_move(chosen, use_map)}, then come back here and stop."
         else:
             upcoming = clauses[done] if done < len(clauses) else "reach the destination and stop"
-            thought = f"{progress}{MOVE_OPENING} '{upcoming}'. So I {move}."
+            head, seen = split_observation(move)
+            # without a place number the Thought must name the whole option (navigator.agreement)
+            if thought_style == "seen-first" and seen and use_map and chosen.place is not None:
+                thought = f"{MOVE_OPENING} '{upcoming}'. I see {seen}. So I {head}."
+            else:
+                thought = f"{progress}{MOVE_OPENING} '{upcoming}'. So I {move}."
             later = clauses[done + 1] if done + 1 < len(clauses) else STOP_CLAUSE
             planning = f"{planned_move(chosen, use_map)}, then '{later}'."
     return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())
