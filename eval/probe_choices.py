@@ -1,6 +1,7 @@
 """How much of the expert's choice can be read from what a prompt says: a linear probe.
 
-    python eval/probe_choices.py --data DIR [--variant map] [--epochs 1,3,10,30] [--output FILE]
+    python eval/probe_choices.py --data DIR [DIR ...] [--words instruction,clause] [--variant map]
+        [--epochs 1,3,10,30] [--output FILE]
 
 A softmax over each state's action options, scored by a linear model of plain
 features of the prompt text alone (the option's direction word crossed with the
@@ -11,6 +12,10 @@ scans held out of training: never val-unseen). Beside it: a uniformly random pic
 and always the first option. If the probe sits near chance, the prompts carry
 little of what the expert knows, and no model trained on them will choose much
 better; if it sits well above the navigator, the navigator has more to learn.
+Several folders of the same states (one make-data command with other ``--captions``)
+compare what each observation source gives away; ``--words clause`` tells the probe
+where in the instruction the expert is, which separates following the instruction's
+progress from choosing the option that matches it.
 """
 
 from __future__ import annotations
@@ -37,6 +42,8 @@ from mapgpt_local.report import bootstrap_interval, resample_indices  # noqa: E4
 BUCKETS = 1 << 18
 DIRECTIONS = ("go up", "go down", "turn left", "turn right", "turn around", "go forward", "move back")
 WORD = re.compile(r"[a-z]+")
+NEXT_CLAUSE = re.compile(r"Next: '(.*?)'\. (?:So I|I see)")
+WORDS = ("instruction", "clause")
 
 
 def _prompt_parts(user: str) -> tuple[str, list[str], int, list[str]]:
@@ -73,13 +80,25 @@ def _hash(feature: str) -> int:
     return int.from_bytes(hashlib.blake2b(feature.encode(), digest_size=8).digest(), "little") % BUCKETS
 
 
-def states(rows: list[dict], names: dict[int, str] | None = None) -> list[tuple[list[np.ndarray], int]]:
+def expert_clause(target: str) -> str | None:
+    """The instruction clause the expert's Thought says comes next (``Next: '...'``), if any."""
+    found = NEXT_CLAUSE.search(target)
+    return found.group(1) if found else None
+
+
+def states(rows: list[dict], names: dict[int, str] | None = None,
+           words: str = "instruction") -> list[tuple[list[np.ndarray], int]]:
     """Each row as (one feature-index array per option, the expert's option); ``names``
-    collects each index's feature."""
+    collects each index's feature. ``words`` ``clause`` crosses the options with the words
+    of the clause the expert's Thought names next instead of the whole instruction's (the
+    instruction's where its Thought names none: stops): the probe then knows where in the
+    instruction the expert is, and only the choice of option is left to it."""
     out = []
     for row in rows:
         user = next(m["content"] for m in row["messages"] if m["role"] == "user")
         instruction, visited, step, options = _prompt_parts(user)
+        if words == "clause":
+            instruction = expert_clause(row["target"]) or instruction
         letter = re.search(r"Action: ?([A-Z]+)\s*$", row["target"]) or re.search(r'"Action": "([A-Z]+)"', row["target"])
         labels = [o.split(".", 1)[0] for o in options]
         if letter is None or letter.group(1) not in labels:
@@ -124,44 +143,74 @@ def interval(w: np.ndarray, data, samples: int = 2000, seed: int = 0) -> tuple[f
     return bootstrap_interval(hits, resample_indices(len(hits), samples, seed))
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", type=Path, required=True, help="a make-data folder (train.jsonl, heldout.jsonl)")
-    parser.add_argument("--variant", default="map")
-    parser.add_argument("--epochs", default="1,3,10,30", help="a probe per count of training epochs (comma-joined)")
-    parser.add_argument("--output", type=Path, default=None)
-    args = parser.parse_args()
-    started = time.time()
-    train_rows = [r for r in read_rows(args.data / "train.jsonl") if r["variant"] == args.variant]
-    held_rows = [r for r in read_rows(args.data / "heldout.jsonl") if r["variant"] == args.variant]
+def _probe_rows(folder: Path, variant: str, words: str, epoch_counts: list[int], names: dict[int, str]):
+    """The table rows of one folder and word set, the held-out states' counts, and the
+    last probe's weights."""
+    train_rows = [r for r in read_rows(folder / "train.jsonl") if r["variant"] == variant]
+    held_rows = [r for r in read_rows(folder / "heldout.jsonl") if r["variant"] == variant]
     if not train_rows or not held_rows:
-        sys.exit(f"{args.data}: no {args.variant} rows in train.jsonl or heldout.jsonl")
-    names: dict[int, str] = {}
-    train, held = states(train_rows, names), states(held_rows)
+        sys.exit(f"{folder}: no {variant} rows in train.jsonl or heldout.jsonl")
+    train, held = states(train_rows, names, words), states(held_rows, words=words)
     moves = [o for r in held_rows for o in _prompt_parts(next(m["content"] for m in r["messages"]
                                                             if m["role"] == "user"))[3] if ":" in o]
     blind = sum("<nothing recognisable>" in o for o in moves)
-    rows = []
-    for epochs in (int(e) for e in args.epochs.split(",")):
+    rows, w = [], None
+    for epochs in epoch_counts:
         w = fit(train, epochs)
         probe, chance, first = accuracy(w, held)
         low, high = interval(w, held)
-        rows.append(f"| linear probe, {epochs} epoch{'s' if epochs > 1 else ''} ({100 * accuracy(w, train)[0]:.1f}% "
-                    f"on its own training states) | {100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |")
+        rows.append(f"| `{folder}` | {words} | {100 * blind / len(moves):.0f} | {epochs} | "
+                    f"{100 * accuracy(w, train)[0]:.1f} | {100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |")
+    return rows, (len(train), len(held), chance, first), w
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, required=True, nargs="+", metavar="DIR",
+                        help="make-data folders (train.jsonl, heldout.jsonl) of the same states, a probe each")
+    parser.add_argument("--variant", default="map")
+    parser.add_argument("--epochs", default="1,3,10,30", help="a probe per count of training epochs (comma-joined)")
+    parser.add_argument("--words", default="instruction",
+                        help="the words crossed with each option, comma-joined: instruction (the whole "
+                             "instruction's), clause (those of the clause the expert's Thought names next: the "
+                             "expert's progress given to the probe, the instruction's where it names none)")
+    parser.add_argument("--output", type=Path, default=None)
+    args = parser.parse_args()
+    word_sets = args.words.split(",")
+    for words in word_sets:
+        if words not in WORDS:
+            parser.error(f"--words: {words!r} is not one of {', '.join(WORDS)}")
+    epoch_counts = [int(e) for e in args.epochs.split(",")]
+    started = time.time()
+    names: dict[int, str] = {}
+    rows, counts, first_weights = [], set(), None
+    for folder in args.data:
+        for words in word_sets:
+            folder_rows, folder_counts, w = _probe_rows(folder, args.variant, words, epoch_counts, names)
+            rows += folder_rows
+            counts.add(folder_counts)
+            first_weights = w if first_weights is None else first_weights
+    if len(counts) > 1:
+        sys.exit("the folders hold different states (their counts of training or held-out states, or the "
+                 "held-out states' options, differ): a table compares probes on the same states")
+    n_train, n_held, chance, first = counts.pop()
     lines = ["# How much of the expert's choice the prompt text gives away (a linear probe)", "",
              f"- command: `python eval/probe_choices.py {' '.join(sys.argv[1:])}`",
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",
              f"- code: {describe(code_version())}; date: {time.strftime('%Y-%m-%d', time.gmtime(started))}",
-             f"- data: `{args.data}` variant {args.variant}: {len(train)} training states, {len(held)} held-out "
-             f"states (train scans held out of training)",
-             f"- of the held-out states' {len(moves)} move options, {blind} ({100 * blind / len(moves):.0f}%) read "
-             f"`<nothing recognisable>`", "",
-             "| picker | expert's choice on held-out states % [95%] |", "|---|---|", *rows,
-             f"| uniformly random (expected) | {100 * chance:.1f} |",
-             f"| always the first option | {100 * first:.1f} |", "",
-             "The heaviest features of the last probe (weight, feature; `d:` the option's direction, `w:` an "
-             "instruction word, `stepN` the step):", "",
-             *(f"- {w[k]:+.2f} `{names.get(k, k)}`" for k in np.argsort(-np.abs(w))[:12]), ""]
+             f"- variant {args.variant}: {n_train} training states, {n_held} held-out states (train scans held "
+             f"out of training) in every folder", "",
+             "| data | words crossed with the options | held-out move options `<nothing recognisable>` % | "
+             "epochs | on its own training states % | expert's choice on held-out states % [95%] |",
+             "|---|---|---|---|---|---|", *rows, "",
+             f"Uniformly random: {100 * chance:.1f}% (expected); always the first option: {100 * first:.1f}%. "
+             "Words: `instruction`, the whole instruction's; `clause`, those of the clause the expert's Thought "
+             "names next (the instruction's where it names none), so the probe is told where in the "
+             "instruction the expert is and only the choice of option is left to it.", "",
+             f"The heaviest features of the first folder's last probe ({word_sets[0]} words; weight, feature; `d:` "
+             "the option's direction, `w:` a word, `stepN` the step):", "",
+             *(f"- {first_weights[k]:+.2f} `{names.get(k, k)}`" for k in np.argsort(-np.abs(first_weights))[:12]),
+             ""]
     text = "\n".join(lines)
     if args.output:
         args.output.write_text(text)

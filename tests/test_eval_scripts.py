@@ -6,6 +6,7 @@ navigator.py, ship_navigator.py and stop_openings.py have tests of their own.)""
 from __future__ import annotations
 
 import json
+import re
 import os
 import subprocess
 import sys
@@ -131,8 +132,27 @@ def test_probe_choices(tmp_path):
                  "--limit", "6", "--variants", "map"]) == 0
     (data / "heldout.jsonl").write_text((data / "train.jsonl").read_text())  # the demo has one scan to hold out
     page = tmp_path / "probe.md"
-    script("probe_choices.py", "--data", data, "--epochs", "1", "--output", page)
-    assert "probe" in page.read_text().lower()
+    script("probe_choices.py", "--data", data, data, "--epochs", "1,3", "--words", "instruction,clause",
+           "--output", page)
+    rows = re.findall(r"^\| `[^`]+` \| (\w+) \| \d+ \| (\d+) \| [\d.]+ \| [\d.]+ \[[\d.]+, [\d.]+\] \|$",
+                      page.read_text(), re.M)
+    assert rows == [("instruction", "1"), ("instruction", "3"), ("clause", "1"), ("clause", "3")] * 2
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "train.jsonl").write_text((data / "train.jsonl").read_text())
+    (other / "heldout.jsonl").write_text((data / "train.jsonl").read_text().split("\n", 1)[1])
+    done = subprocess.run([sys.executable, str(EVAL / "probe_choices.py"), "--data", data, other, "--epochs", "1"],
+                          capture_output=True, text=True)
+    assert done.returncode != 0 and "different states" in done.stderr
+
+
+def test_probe_choices_clause_words_are_the_experts_next_clause():
+    sys.path.insert(0, str(EVAL))
+    from probe_choices import expert_clause
+
+    assert expert_clause("Thought: Next: 'go up the stairs'. So I go up to Place 3: <stairs>.") == "go up the stairs"
+    assert expert_clause("Thought: Next: 'it's the hall'. I see <a hall>. So I go forward to Place 2.") == "it's the hall"
+    assert expert_clause("Thought: I have followed the whole instruction and reached the destination") is None
 
 
 def test_build_llama_server(tmp_path):
