@@ -48,6 +48,7 @@ sys.path.insert(0, str(ROOT))
 from mapgpt_local.errors import MapGPTError  # noqa: E402
 from mapgpt_local.llm.base import OfferedOption, stop_label  # noqa: E402
 from mapgpt_local.navigator.agreement import named_share, run_choices, thought_labels  # noqa: E402
+from mapgpt_local.navigator.expert import next_clause  # noqa: E402
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (DIFFERENCE_HEADER, DIFFERENCE_KEYS, bootstrap_interval, build_report,  # noqa: E402
@@ -192,6 +193,24 @@ def thought_figures(rows: list[dict], answers: list[dict]) -> dict[str, list[flo
         figures["names"].append(float(said is not None))
         figures["right"].append(0.0 if said is None else float(named_share(said, frozenset({answer["expert"]}))))
         figures["agree"].append(float(said is not None and answer["chosen"] in said))
+    return figures
+
+
+def clause_figures(rows: list[dict], answers: list[dict]) -> dict[str, list[float]]:
+    """One value per state: ``moves`` (1 where the expert's label names the clause that
+    comes next, ``Next: '...'``, before a move), ``same`` (1 there where the answer's
+    Thought names the same clause), ``same_right`` and ``other_right`` (1 where the
+    answer's action is the expert's, among the states of ``same`` and of the rest of
+    ``moves``); ``other`` is ``moves`` less ``same``."""
+    figures = {"moves": [], "same": [], "other": [], "same_right": [], "other_right": []}
+    for row, answer in zip(rows, answers):
+        expert = next_clause(row["target"])
+        moves = expert is not None
+        same = moves and next_clause(answer["text"]) == expert
+        right = answer["chosen"] == answer["expert"]
+        for key, value in (("moves", moves), ("same", same), ("other", moves and not same),
+                           ("same_right", same and right), ("other_right", moves and not same and right)):
+            figures[key].append(float(value))
     return figures
 
 
@@ -355,6 +374,16 @@ def states(args) -> list[str]:
         share_cell, diff = share_cells(hits, None if name == named[0][0] else reference, move_idx)
         apart.append(f"| {name} | {f['stopped_there']} of {f['expert_stops']} | {f['stopped_early']} of "
                      f"{len(hits)} | {share_cell} | {diff} |")
+    clauses = {name: {k: np.array(v) for k, v in clause_figures(rows, results[name]).items()} for name, _ in named}
+    progress = ["| adapter | its Thought's next clause the expert's [95%] | expert's choice where it is [95%] | "
+                "... where it is not [95%] |", "|---|---|---|---|"]
+    for name, _ in named:
+        c = clauses[name]
+        same, _ = ratio_cells(c["same"], c["moves"], idx)
+        same_right, _ = ratio_cells(c["same_right"], c["same"], idx)
+        other_right, _ = ratio_cells(c["other_right"], c["other"], idx)
+        progress.append(f"| {name} | {same} | {same_right} | {other_right} |")
+    n_clause = int(clauses[named[0][0]]["moves"].sum())
     return [f"{len(rows)} held-out `{args.variant}` states of `{args.data}` (train scans held out of training, "
             f"the expert's own states), each answered once under the run's constraint; run flags "
             f"`{shlex.join(args.extra)}` (an adapter's own after its file). Expert's choice: the answer's action is the row's label. The "
@@ -365,7 +394,11 @@ def states(args) -> list[str]:
             "the same resample, so the difference is paired by state).", "", *table, "",
             "The same answers apart by what the expert does: stop (where it stops, and where the answer "
             "stops instead of moving) or move (the expert's choice on the states where it moves; intervals "
-            "over those states):", "", *apart, ""]
+            "over those states):", "", *apart, "",
+            f"Following the instruction apart from choosing the option: at the {n_clause} states where the "
+            "expert's label names the clause that comes next before a move (`Next: '...'`), how often the "
+            "answer's Thought names the same clause, and the expert's choice among those states and among the "
+            "rest (intervals over resamples of all the states):", "", *progress, ""]
 
 
 def export(snapshot: Path) -> Path:

@@ -34,6 +34,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from mapgpt_local.navigator.expert import next_clause  # noqa: E402
 from mapgpt_local.navigator.make_data import read_rows  # noqa: E402
 from navigator import prompt_options  # noqa: E402  (eval/navigator.py, beside this file)
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
@@ -42,7 +43,6 @@ from mapgpt_local.report import bootstrap_interval, resample_indices  # noqa: E4
 BUCKETS = 1 << 18
 DIRECTIONS = ("go up", "go down", "turn left", "turn right", "turn around", "go forward", "move back")
 WORD = re.compile(r"[a-z]+")
-NEXT_CLAUSE = re.compile(r"Next: '(.*?)'\. (?:So I|I see)")
 WORDS = ("instruction", "clause")
 
 
@@ -80,12 +80,6 @@ def _hash(feature: str) -> int:
     return int.from_bytes(hashlib.blake2b(feature.encode(), digest_size=8).digest(), "little") % BUCKETS
 
 
-def expert_clause(target: str) -> str | None:
-    """The instruction clause the expert's Thought says comes next (``Next: '...'``), if any."""
-    found = NEXT_CLAUSE.search(target)
-    return found.group(1) if found else None
-
-
 def states(rows: list[dict], names: dict[int, str] | None = None,
            words: str = "instruction") -> list[tuple[list[np.ndarray], int]]:
     """Each row as (one feature-index array per option, the expert's option); ``names``
@@ -98,7 +92,7 @@ def states(rows: list[dict], names: dict[int, str] | None = None,
         user = next(m["content"] for m in row["messages"] if m["role"] == "user")
         instruction, visited, step, options = _prompt_parts(user)
         if words == "clause":
-            instruction = expert_clause(row["target"]) or instruction
+            instruction = next_clause(row["target"]) or instruction
         letter = re.search(r"Action: ?([A-Z]+)\s*$", row["target"]) or re.search(r'"Action": "([A-Z]+)"', row["target"])
         labels = [o.split(".", 1)[0] for o in options]
         if letter is None or letter.group(1) not in labels:

@@ -146,15 +146,6 @@ def test_probe_choices(tmp_path):
     assert done.returncode != 0 and "different states" in done.stderr
 
 
-def test_probe_choices_clause_words_are_the_experts_next_clause():
-    sys.path.insert(0, str(EVAL))
-    from probe_choices import expert_clause
-
-    assert expert_clause("Thought: Next: 'go up the stairs'. So I go up to Place 3: <stairs>.") == "go up the stairs"
-    assert expert_clause("Thought: Next: 'it's the hall'. I see <a hall>. So I go forward to Place 2.") == "it's the hall"
-    assert expert_clause("Thought: I have followed the whole instruction and reached the destination") is None
-
-
 def test_build_llama_server(tmp_path):
     require("llama_cpp", extra="llama")
     done = subprocess.run(["bash", str(EVAL / "build_llama_server.sh")], cwd=REPO, capture_output=True, text=True,

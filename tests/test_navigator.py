@@ -92,6 +92,14 @@ def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
         expert_answer(None, None, "", [], thought_style="long")
 
 
+def test_the_next_clause_is_read_from_short_and_seen_first_thoughts():
+    from mapgpt_local.navigator.expert import next_clause
+
+    assert next_clause("Thought: Next: 'go up the stairs'. So I go up to Place 3: <stairs>.") == "go up the stairs"
+    assert next_clause("Thought: Next: 'it's the hall'. I see <a hall>. So I go forward to Place 2.") == "it's the hall"
+    assert next_clause("Thought: I have followed the whole instruction and reached the destination") is None
+
+
 def test_a_seen_first_thought_writes_the_observation_before_the_move(tmp_path):
     """--expert-thought seen-first: the short Thought's rows with the chosen option's
     observation moved before its direction and place; the Thought still names the same
@@ -344,6 +352,24 @@ def test_states_thought_columns_count_only_answers_that_name_a_move():
     _, better = navigator.ratio_cells(always, names, idx, (agree, names))
     assert better.startswith("+33.3 [+0.0, ")
     assert navigator.ratio_cells(np.zeros(4), np.zeros(4), idx) == ("", "")
+
+
+def test_states_clause_table_splits_following_the_instruction_from_choosing():
+    """The clause figures: only states whose expert label names a next clause count;
+    an answer naming the same clause (short or seen-first spelling) counts as following,
+    and its choice is scored apart from the answers that name another or none."""
+    navigator = load_navigator_script()
+    move = {"target": "Thought: Next: 'go up'. So I go up to Place 1: <stairs>.\nAction: B"}
+    stop = {"target": "Thought: I have followed the whole instruction and reached the destination.\nAction: A"}
+    answers = [{"expert": "B", "chosen": "B", "text": "Thought: Next: 'go up'. I see <stairs>. So I go up to Place 1."},
+               {"expert": "B", "chosen": "C", "text": "Thought: Next: 'go up'. So I turn left to Place 2: <a door>."},
+               {"expert": "B", "chosen": "B", "text": "Thought: Next: 'enter the hall'. So I go up to Place 1: <x>."},
+               {"expert": "B", "chosen": "A", "text": "Thought: I have followed the whole instruction."},
+               {"expert": "A", "chosen": "A", "text": "Thought: Next: 'go up'. So I go up to Place 1: <stairs>."}]
+    got = navigator.clause_figures([move] * 4 + [stop], answers)
+    assert got == {"moves": [1.0, 1.0, 1.0, 1.0, 0.0], "same": [1.0, 1.0, 0.0, 0.0, 0.0],
+                   "other": [0.0, 0.0, 1.0, 1.0, 0.0], "same_right": [1.0, 0.0, 0.0, 0.0, 0.0],
+                   "other_right": [0.0, 0.0, 1.0, 0.0, 0.0]}
 
 
 def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):

@@ -28,6 +28,7 @@ _UNSAFE = re.compile(r'[^ !#-\[\]-~]')
 STOP_CLAUSE = "stop at the destination"
 STOP_OPENING = "I have followed the whole instruction"
 MOVE_OPENING = "Next:"
+_NEXT_CLAUSE = re.compile(r"Next: '(.*?)'\. (?:So I|I see)")
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,13 @@ def plain_text(text: str) -> str:
     folded = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode()
     folded = folded.replace('"', "'").replace("\\", "/")
     return re.sub(r"\s+", " ", _UNSAFE.sub(" ", folded)).strip()
+
+
+def next_clause(answer: str) -> str | None:
+    """The instruction clause an answer's Thought says comes next (``Next: '...'`` before
+    its move, as the expert's short and seen-first Thoughts write it), if it names one."""
+    found = _NEXT_CLAUSE.search(answer)
+    return found.group(1) if found else None
 
 
 def instruction_clauses(instruction: str) -> list[str]:
