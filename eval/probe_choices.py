@@ -177,17 +177,18 @@ def main() -> int:
     epoch_counts = [int(e) for e in args.epochs.split(",")]
     started = time.time()
     names: dict[int, str] = {}
-    rows, counts, first_weights = [], set(), None
+    rows, counts, first_weights = [], {}, None
     for folder in args.data:
         for words in word_sets:
-            folder_rows, folder_counts, w = _probe_rows(folder, args.variant, words, epoch_counts, names)
+            folder_rows, counts[folder], w = _probe_rows(folder, args.variant, words, epoch_counts, names)
             rows += folder_rows
-            counts.add(folder_counts)
             first_weights = w if first_weights is None else first_weights
-    if len(counts) > 1:
-        sys.exit("the folders hold different states (their counts of training or held-out states, or the "
-                 "held-out states' options, differ): a table compares probes on the same states")
-    n_train, n_held, chance, first = counts.pop()
+    n_train, n_held, chance, first = counts[args.data[0]]
+    differ = [str(f) for f, c in counts.items() if c != counts[args.data[0]]]
+    if differ:
+        sys.exit(f"{', '.join(differ)}: other states than {args.data[0]} (the counts of training or held-out "
+                 "states, or the held-out states' options or labels, differ): a table compares probes on the "
+                 "same states")
     lines = ["# How much of the expert's choice the prompt text gives away (a linear probe)", "",
              f"- command: `python eval/probe_choices.py {' '.join(sys.argv[1:])}`",
              f"- machine: {platform.machine()}, {os.cpu_count()} CPU cores, Python {platform.python_version()}",

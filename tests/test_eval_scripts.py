@@ -143,7 +143,7 @@ def test_probe_choices(tmp_path):
     (other / "heldout.jsonl").write_text((data / "train.jsonl").read_text().split("\n", 1)[1])
     done = subprocess.run([sys.executable, str(EVAL / "probe_choices.py"), "--data", data, other, "--epochs", "1"],
                           capture_output=True, text=True)
-    assert done.returncode != 0 and "different states" in done.stderr
+    assert done.returncode != 0 and f"{other}: other states than {data}" in done.stderr
 
 
 def test_build_llama_server(tmp_path):
