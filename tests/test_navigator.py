@@ -61,6 +61,21 @@ def test_expert_labels_reproduce_the_shortest_path(tmp_path):
             assert metrics["spl"] == pytest.approx(want_spl)
 
 
+def rows_of_two_thought_styles(tmp_path, first: str, second: str):
+    """The demo's make-data rows with two --expert-thought styles, checked to hold the same
+    states, actions, distances and plans: (row, row, parsed answer, parsed answer) pairs."""
+    a = make_demo_data(tmp_path / first, "--variants", "map", "--expert-thought", first)
+    b = make_demo_data(tmp_path / second, "--variants", "map", "--expert-thought", second)
+    assert len(a) == len(b) > 21
+    pairs = []
+    for x, y in zip(a, b):
+        assert (x["id"], x["messages"], x["executed"]) == (y["id"], y["messages"], y["executed"])
+        px, py = parse_answer(x["target"], list(x["labels"])), parse_answer(y["target"], list(y["labels"]))
+        assert (px.action, px.distance, px.planning) == (py.action, py.distance, py.planning)
+        pairs.append((x, y, px, py))
+    return pairs
+
+
 def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
     """--expert-thought short: the same states, actions, distances and plans, a Thought
     without the account of what is done that still names the move, and summary.json
@@ -69,14 +84,8 @@ def test_a_short_expert_thought_keeps_the_states_and_the_choice(tmp_path):
     from mapgpt_local.navigator.agreement import thought_move
     from mapgpt_local.navigator.expert import THOUGHT_STYLES, expert_answer
 
-    full = make_demo_data(tmp_path / "full", "--variants", "map")
-    short = make_demo_data(tmp_path / "short", "--variants", "map", "--expert-thought", "short")
-    assert len(full) == len(short) > 21
     n_moves = 0
-    for f, s in zip(full, short):
-        assert (f["id"], f["messages"], f["executed"]) == (s["id"], s["messages"], s["executed"])
-        fa, sa = parse_answer(f["target"], list(f["labels"])), parse_answer(s["target"], list(s["labels"]))
-        assert (fa.action, fa.distance, fa.planning) == (sa.action, sa.distance, sa.planning)
+    for f, s, fa, sa in rows_of_two_thought_styles(tmp_path, "full", "short"):
         assert len(sa.thought) < len(fa.thought) and fa.thought.endswith(sa.thought)
         assert "Done so far" not in sa.thought and "just started" not in sa.thought
         if thought_move(f["target"]) is not None:
@@ -110,14 +119,8 @@ def test_a_seen_first_thought_writes_the_observation_before_the_move(tmp_path):
     assert split_observation("go forward to Place 4: <a hall>, which also includes <a lamp>") == (
         "go forward to Place 4", "<a hall>, which also includes <a lamp>")
     assert split_observation("stop") == ("stop", "")
-    short = make_demo_data(tmp_path / "short", "--variants", "map", "--expert-thought", "short")
-    seen = make_demo_data(tmp_path / "seen", "--variants", "map", "--expert-thought", "seen-first")
-    assert len(short) == len(seen) > 21
     n_moved = 0
-    for a, b in zip(short, seen):
-        assert (a["id"], a["messages"], a["executed"]) == (b["id"], b["messages"], b["executed"])
-        sa, sb = parse_answer(a["target"], list(a["labels"])), parse_answer(b["target"], list(b["labels"]))
-        assert (sa.action, sa.distance, sa.planning) == (sb.action, sb.distance, sb.planning)
+    for a, b, sa, sb in rows_of_two_thought_styles(tmp_path, "short", "seen-first"):
         assert thought_move(a["target"]) == thought_move(b["target"])
         found = re.fullmatch(r"(Next: '.*'\.) So I (.*?): (<.*>)\.", sa.thought)
         if found:
@@ -126,7 +129,7 @@ def test_a_seen_first_thought_writes_the_observation_before_the_move(tmp_path):
         else:
             assert sb.thought == sa.thought
     assert n_moved > 21
-    assert json.loads((tmp_path / "seen" / "summary.json").read_text())["settings"]["expert_thought"] == "seen-first"
+    assert json.loads((tmp_path / "seen-first" / "summary.json").read_text())["settings"]["expert_thought"] == "seen-first"
 
 
 def _subparser(parser, name):
