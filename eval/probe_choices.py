@@ -137,25 +137,28 @@ def interval(w: np.ndarray, data, samples: int = 2000, seed: int = 0) -> tuple[f
     return bootstrap_interval(hits, resample_indices(len(hits), samples, seed))
 
 
-def _probe_rows(folder: Path, variant: str, words: str, epoch_counts: list[int], names: dict[int, str]):
-    """The table rows of one folder and word set, the held-out states' counts, and the
-    last probe's weights."""
+def _probe_rows(folder: Path, variant: str, word_sets: list[str], epoch_counts: list[int],
+                names: dict[int, str]):
+    """The table rows of one folder, each word set's probes on its rows read once, the
+    held-out states' counts, and the first word set's last probe's weights."""
     train_rows = [r for r in read_rows(folder / "train.jsonl") if r["variant"] == variant]
     held_rows = [r for r in read_rows(folder / "heldout.jsonl") if r["variant"] == variant]
     if not train_rows or not held_rows:
         sys.exit(f"{folder}: no {variant} rows in train.jsonl or heldout.jsonl")
-    train, held = states(train_rows, names, words), states(held_rows, words=words)
     moves = [o for r in held_rows for o in _prompt_parts(next(m["content"] for m in r["messages"]
                                                             if m["role"] == "user"))[3] if ":" in o]
     blind = sum("<nothing recognisable>" in o for o in moves)
-    rows, w = [], None
-    for epochs in epoch_counts:
-        w = fit(train, epochs)
-        probe, chance, first = accuracy(w, held)
-        low, high = interval(w, held)
-        rows.append(f"| `{folder}` | {words} | {100 * blind / len(moves):.0f} | {epochs} | "
-                    f"{100 * accuracy(w, train)[0]:.1f} | {100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |")
-    return rows, (len(train), len(held), chance, first), w
+    rows, first_weights = [], None
+    for words in word_sets:
+        train, held = states(train_rows, names, words), states(held_rows, words=words)
+        for epochs in epoch_counts:
+            w = fit(train, epochs)
+            probe, chance, first = accuracy(w, held)
+            low, high = interval(w, held)
+            rows.append(f"| `{folder}` | {words} | {100 * blind / len(moves):.0f} | {epochs} | "
+                        f"{100 * accuracy(w, train)[0]:.1f} | {100 * probe:.1f} [{100 * low:.1f}, {100 * high:.1f}] |")
+        first_weights = w if first_weights is None else first_weights
+    return rows, (len(train), len(held), chance, first), first_weights
 
 
 def main() -> int:
@@ -179,10 +182,9 @@ def main() -> int:
     names: dict[int, str] = {}
     rows, counts, first_weights = [], {}, None
     for folder in args.data:
-        for words in word_sets:
-            folder_rows, counts[folder], w = _probe_rows(folder, args.variant, words, epoch_counts, names)
-            rows += folder_rows
-            first_weights = w if first_weights is None else first_weights
+        folder_rows, counts[folder], w = _probe_rows(folder, args.variant, word_sets, epoch_counts, names)
+        rows += folder_rows
+        first_weights = w if first_weights is None else first_weights
     n_train, n_held, chance, first = counts[args.data[0]]
     differ = [str(f) for f, c in counts.items() if c != counts[args.data[0]]]
     if differ:
