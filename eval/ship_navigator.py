@@ -48,6 +48,8 @@ def _make_data_command(made: dict, output: str) -> str:
         flags.append(f"--objects {made['objects']}")
     if made.get("expert_thought", "full") != "full":
         flags.append(f"--expert-thought {made['expert_thought']}")
+    if made.get("expert_plan", "next") != "next":
+        flags.append(f"--expert-plan {made['expert_plan']}")
     flags.append(f"--output {output}")
     return "mapgpt-local make-data " + " ".join(flags)
 
@@ -119,7 +121,8 @@ def main() -> int:
                   "make_data_settings": {k: d["settings"].get(k) for k in
                                          ("dataset", "split", "per_scene", "sample", "seed", "detour", "variants",
                                           "holdout_scans", "student", "beta", "lora", "options_layout", "system")}
-                                      | {"expert_thought": d["settings"].get("expert_thought", "full")},
+                                      | {"expert_thought": d["settings"].get("expert_thought", "full"),
+                                         "expert_plan": d["settings"].get("expert_plan", "next")},
                   "rows": d["rows"], "holdout_scans": d["holdout_scans"], "sha256": digest}
                  for d, f, digest in zip(summaries, folders, _as_list(settings["data_sha256"]))],
         "observations": summaries[0]["settings"].get("observations"),

@@ -132,6 +132,47 @@ def test_a_seen_first_thought_writes_the_observation_before_the_move(tmp_path):
     assert json.loads((tmp_path / "seen-first" / "summary.json").read_text())["settings"]["expert_thought"] == "seen-first"
 
 
+def test_a_current_and_next_plan_names_the_clause_the_move_serves(tmp_path):
+    """--expert-plan current-and-next: the same states, Thoughts, actions and distances;
+    each move's plan names the clause its Thought says comes next before the clause after
+    it, and the next prompt's Previous Planning is that plan."""
+    from mapgpt_local.cli import build_parser
+    from mapgpt_local.navigator.expert import PLAN_STYLES, expert_answer, next_clause
+
+    a = make_demo_data(tmp_path / "next", "--variants", "map", "--expert-thought", "short")
+    b = make_demo_data(tmp_path / "both", "--variants", "map", "--expert-thought", "short",
+                       "--expert-plan", "current-and-next")
+    assert len(a) == len(b) > 21
+    n_named = 0
+    for x, y in zip(a, b):
+        assert (x["id"], x["executed"], x["labels"]) == (y["id"], y["executed"], y["labels"])
+        px, py = parse_answer(x["target"], list(x["labels"])), parse_answer(y["target"], list(y["labels"]))
+        assert (px.action, px.distance, px.thought) == (py.action, py.distance, py.thought)
+        clause = next_clause(x["target"])
+        if clause is not None and ", then '" in px.planning:
+            n_named += 1
+            move, _, later = px.planning.partition(", then '")
+            assert py.planning == f"{move} for '{clause}', then '{later}"
+        else:
+            assert py.planning == px.planning
+    assert n_named > 21
+    by_id = {r["id"]: r for r in b}
+    n_carried = 0
+    for r in b:
+        episode, variant, step = r["id"].rsplit(":", 2)
+        before = by_id.get(f"{episode}:{variant}:{int(step) - 1}")
+        if before is not None and before["executed"] == "expert":
+            plan = parse_answer(before["target"], list(before["labels"])).planning
+            assert f"Previous Planning:\n{plan}\n" in r["messages"][-1]["content"]
+            n_carried += 1
+    assert n_carried > 10
+    assert json.loads((tmp_path / "both" / "summary.json").read_text())["settings"]["expert_plan"] == "current-and-next"
+    choices = next(a.choices for a in _subparser(build_parser(), "make-data")._actions if a.dest == "expert_plan")
+    assert tuple(choices) == PLAN_STYLES
+    with pytest.raises(ValueError, match="plan_style"):
+        expert_answer(None, None, "", [], plan_style="later")
+
+
 def _subparser(parser, name):
     import argparse
 

@@ -26,11 +26,14 @@ def add_commands(sub) -> dict:
     make.add_argument("--beta", type=bounded(float, 0.0, 1.0), default=0.5, help="with --student: the chance the expert acts")
     make.add_argument("--holdout-scans", type=bounded(int, 0), default=0,
                       help="K seeded scans whose states go to heldout.jsonl (validation) instead of train.jsonl")
-    # the styles of navigator.expert.THOUGHT_STYLES, spelt out so the CLI starts without the graph code
+    # the styles of navigator.expert.THOUGHT_STYLES and PLAN_STYLES, spelt out so the CLI starts without the graph code
     make.add_argument("--expert-thought", choices=("full", "short", "seen-first"), default="full",
                       help="the expert's Thought: full (what is done, what comes next, the move), short "
                            "(what comes next and the move) or seen-first (short, the chosen option's "
                            "observation before its direction and place)")
+    make.add_argument("--expert-plan", choices=("next", "current-and-next"), default="next",
+                      help="the expert's New Planning: next (the move, then the clause after the one it serves) "
+                           "or current-and-next (the move for the clause it serves, then the one after)")
     make.add_argument("--max-actions", type=POSITIVE, default=15)
     make.add_argument("--quiet", action="store_true", help="no progress bar")
     add_agent_args(make.add_argument_group("MapGPT agent (as run; the backend's model sizes the prompts)"))
@@ -109,7 +112,8 @@ def cmd_make_data(args) -> int:
     def teacher():
         return TeacherBackend(data.graphs, by_id, sizer, response_format=args.response_format,
                               thought_chars=args.thought_chars, planning_chars=args.planning_chars,
-                              thought_style=args.expert_thought, detour=args.detour,
+                              thought_style=args.expert_thought, plan_style=args.expert_plan,
+                              detour=args.detour,
                               student=sizer if args.student else None, beta=args.beta, seed=args.seed)
 
     seen = build_observer(args, data)  # one for every variant's agent

@@ -121,6 +121,7 @@ def planned_move(option: OfferedOption, use_map: bool) -> str:
 
 
 THOUGHT_STYLES = ("full", "short", "seen-first")
+PLAN_STYLES = ("next", "current-and-next")
 
 
 def split_observation(move: str) -> tuple[str, str]:
@@ -132,7 +133,7 @@ def split_observation(move: str) -> tuple[str, str]:
 
 def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequence[OfferedOption],
                   chosen: OfferedOption | None = None, *, use_map: bool = True, thought_chars: int = 1000,
-                  planning_chars: int = 600, thought_style: str = "full") -> ExpertAnswer:
+                  planning_chars: int = 600, thought_style: str = "full", plan_style: str = "next") -> ExpertAnswer:
     """The answer at ``here``; ``chosen`` (default: the expert's option) is the option
     the texts argue for, so a deliberate detour can be written in the same voice.
     ``thought_style`` ``short`` leaves out the Thought's account of what is done (the
@@ -140,9 +141,14 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
     chosen option's observation written before its direction and place (``Next: '...'.
     I see <a hall>. So I go forward to Place 4.``), so the answer's first words that
     differ between options are the observation a clause is matched with, not the
-    direction word."""
+    direction word. ``plan_style`` ``next`` plans the move, then the clause after the one
+    it serves; ``current-and-next`` names the clause the move serves too (``go forward to
+    Place 4 for '...', then '...'``), so the next prompt's Previous Planning holds the
+    clause in hand beside the one after it, and telling progress is choosing between them."""
     if thought_style not in THOUGHT_STYLES:
         raise ValueError(f"thought_style must be one of {', '.join(THOUGHT_STYLES)}, not {thought_style!r}")
+    if plan_style not in PLAN_STYLES:
+        raise ValueError(f"plan_style must be one of {', '.join(PLAN_STYLES)}, not {plan_style!r}")
     chosen = chosen or expert_option(graph, episode, here, options)
     clauses = instruction_clauses(episode.instruction)
     done = clauses_done(len(clauses), progress_along(graph, episode, here))
@@ -170,7 +176,8 @@ def expert_answer(graph: NavGraph, episode: Episode, here: str, options: Sequenc
             else:
                 thought = f"{progress}{MOVE_OPENING} '{upcoming}'. So I {move}."
             later = clauses[done + 1] if done + 1 < len(clauses) else STOP_CLAUSE
-            planning = f"{planned_move(chosen, use_map)}, then '{later}'."
+            serves = f" for '{upcoming}'" if plan_style == "current-and-next" else ""
+            planning = f"{planned_move(chosen, use_map)}{serves}, then '{later}'."
     return ExpertAnswer(chosen.label, distance, thought[:thought_chars].rstrip(), planning[:planning_chars].rstrip())
 
 

@@ -50,6 +50,7 @@ class TeacherBackend:
     thought_chars: int = 1000
     planning_chars: int = 600
     thought_style: str = "full"
+    plan_style: str = "next"
     detour: float = 0.0
     student: Backend | None = None
     beta: float = 1.0
@@ -97,7 +98,7 @@ class TeacherBackend:
             raise MapGPTError(f"the expert has no episode {step.episode_id!r}")
         graph = self.graphs[step.scan]
         bounds = dict(use_map=self.use_map, thought_chars=self.thought_chars, planning_chars=self.planning_chars,
-                      thought_style=self.thought_style)
+                      thought_style=self.thought_style, plan_style=self.plan_style)
         target = self._render(expert_answer(graph, episode, step.viewpoint, step.options, **bounds))
         rng = random.Random(f"{self.seed}:{episode.id}:{request.seed}")
         executed, text = "expert", target
