@@ -4,7 +4,8 @@
     python eval/navigator.py compare --map-adapter A.gguf [--nomap-adapter B.gguf] [--sample 216]
                                      [--tasks r2r,reverie] [--only ROWS] [--no-run] [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py states --data DIR --adapter NAME=A.gguf [NAME=B.gguf ...] [--rows N]
-                                    [--adapter-flags NAME=FLAGS ...] [--output FILE] [-- RUN FLAGS]
+                                    [--adapter-flags NAME=FLAGS ...] [--adapter-data NAME=DIR ...]
+                                    [--output FILE] [-- RUN FLAGS]
     python eval/navigator.py training --training NAME=DIR [NAME=DIR ...] [--up-to N] [--output FILE]
     python eval/navigator.py runs --run NAME=DIR [NAME=DIR ...] [--title T] [--output FILE]
 
@@ -22,7 +23,9 @@ finished. ``states``: each adapter (``base`` for none)
 answers the prompts of a make-data folder's held-out rows (train scans, the expert's
 own states, byte for byte the run's prompts) under the run's constraint, and is
 scored on whether its action is the expert's label: the same states for every
-adapter, so differences are paired. ``training``: training runs side by side (the
+adapter, so differences are paired (``--adapter-data``: an adapter trained on another
+make-data folder's prompts of the same states, its plans written otherwise, say, answers
+that folder's). ``training``: training runs side by side (the
 settings that differ, seconds per step, samples an hour, the loss, the held-out
 validation loss at common checkpoints), e.g. float32 against bfloat16 autocast.
 ``runs``: finished runs (a DAgger round's adapter against the navigator on held-out
@@ -281,9 +284,25 @@ def kept_records(out: Path, header: dict, refusal: str) -> dict[str, dict]:
     return {}
 
 
-def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dict]:
+def same_states(rows: list[dict], other: list[dict], folder: Path) -> None:
+    """Exit naming ``folder`` and the first row where ``other`` (another make-data folder's
+    held-out rows) is not the states of ``rows``: the same ids, options and expert's action."""
+    from mapgpt_local.mapgpt.parse import parse_answer
+
+    if [r["id"] for r in other] != [r["id"] for r in rows]:
+        sys.exit(f"{folder}/heldout.jsonl holds other states than --data's ({len(other)} rows against {len(rows)})")
+    for a, b in zip(rows, other):
+        labels = list(a["labels"])
+        if a["labels"] != b["labels"] or (parse_answer(a["target"], labels).action
+                                          != parse_answer(b["target"], labels).action):
+            sys.exit(f"{folder}/heldout.jsonl row {b['id']}: other options or another expert's action than --data's")
+
+
+def answer_states(rows: list[dict], run_flags: list[str], out: Path, data: Path | None = None) -> list[dict]:
     """Each row's prompt answered as ``run`` with ``run_flags`` would answer it, one
-    JSON line per row in ``out`` (resumed; a file of other flags is refused)."""
+    JSON line per row in ``out`` (resumed; a file of other flags is refused). ``data``:
+    the make-data folder the rows come from, named in the file's header where it is not
+    the table's own, so answers to one folder's prompts are never taken for another's."""
     from tqdm import tqdm
 
     from mapgpt_local.cli import build_parser
@@ -295,7 +314,9 @@ def answer_states(rows: list[dict], run_flags: list[str], out: Path) -> list[dic
 
     args = build_parser().parse_args(["run", *run_flags])
     header = {"run_flags": run_flags, "lora_sha256": file_digest(Path(args.lora)) if args.lora else None}
-    done = kept_records(out, header, "holds answers of other run flags or another adapter")
+    if data is not None:
+        header["data"] = str(data)
+    done = kept_records(out, header, "holds answers of other run flags, another adapter or other prompts")
     todo = [r for r in rows if r["id"] not in done]
     if todo:
         # the prompts are the rows' own: the agent gives the backend and the constraint's bounds, its
@@ -337,10 +358,18 @@ def states(args) -> list[str]:
     unknown = set(own) - {name for name, _ in named}
     if unknown:
         sys.exit(f"--adapter-flags names no --adapter: {', '.join(sorted(unknown))}")
+    own_data = {}
+    for name, folder in args.adapter_data:
+        if name not in {n for n, _ in named} or folder is None:
+            sys.exit(f"--adapter-data {name}: give NAME=FOLDER for a NAME of --adapter")
+        own_data[name] = heldout_states(folder, args.variant, args.rows)
+        same_states(rows, own_data[name], folder)
+    folders = dict(args.adapter_data)
     results = {}
     for name, path in named:
         flags = adapter_run_flags(name, path, args.extra, own)
-        results[name] = answer_states(rows, flags, args.runs_dir / "states" / f"{name}.jsonl")
+        results[name] = answer_states(own_data.get(name, rows), flags, args.runs_dir / "states" / f"{name}.jsonl",
+                                      folders.get(name))
     idx = resample_indices(len(rows), 2000, 0)
     chance = 100 * np.mean([1 / r["options"] for r in results[named[0][0]]])
     first = np.array([r["chosen"] == r["expert"] for r in results[named[0][0]]], float)
@@ -360,6 +389,7 @@ def states(args) -> list[str]:
         agree, agree_diff = ratio_cells(t["agree"], t["names"], idx,
                                         None if is_first else (lead["agree"], lead["names"]))
         flags = f", `{shlex.join(own[name])}`" if name in own else ""
+        flags += f", the prompts of `{folders[name]}`" if name in folders else ""
         table.append(f"| {name} (`{path or 'no adapter'}`{flags}) | {share_cell} | {diff} | "
                      f"{100 * t['names'].mean():.0f}% | {right} | {agree} | {agree_diff} | {seconds:.2f} |")
     table.append(f"| uniformly random (expected) | {chance:.1f} | | | | | | |")
@@ -673,6 +703,10 @@ def main() -> int:
     parser.add_argument("--adapter-flags", nargs="+", action="extend", type=named_flags, default=[],
                         metavar="NAME=FLAGS", help="states: run flags of one adapter's answers only, after the "
                                                    "shared ones (e.g. 'cont20-bias=--stop-bias 0.5')")
+    parser.add_argument("--adapter-data", nargs="+", action="extend", type=named_path, default=[],
+                        metavar="NAME=DIR", help="states: one adapter answers this make-data folder's held-out "
+                                                 "prompts of the same states (ids, options and expert's actions "
+                                                 "checked) instead of --data's")
     parser.add_argument("--map-adapter", type=Path)
     parser.add_argument("--nomap-adapter", type=Path)
     parser.add_argument("--sample", type=int, default=216)

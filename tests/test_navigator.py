@@ -416,6 +416,55 @@ def test_states_clause_table_splits_following_the_instruction_from_choosing():
                    "other_right": [0.0, 0.0, 1.0, 0.0, 0.0]}
 
 
+def test_states_answers_another_folders_prompts_of_the_same_states(tmp_path):
+    """--adapter-data: an adapter answers another make-data folder's prompts of the same
+    states (checked: ids, options, expert's actions), its kept answers name that folder,
+    and answers kept for --data's prompts are not taken for them."""
+    from mapgpt_local.identity import file_digest
+
+    navigator = load_navigator_script()
+    for name, plan in (("next", "next"), ("both", "current-and-next")):
+        make_demo_data(tmp_path / name, "--variants", "map", "--expert-thought", "short", "--expert-plan", plan)
+        (tmp_path / name / "train.jsonl").rename(tmp_path / name / "heldout.jsonl")
+    rows = navigator.heldout_states(tmp_path / "next", "map", None)
+    other = navigator.heldout_states(tmp_path / "both", "map", None)
+    navigator.same_states(rows, other, tmp_path / "both")
+    assert sum(a["messages"] != b["messages"] for a, b in zip(rows, other)) > 10
+    lora = tmp_path / "a.gguf"
+    lora.write_bytes(b"not read: every answer is kept")
+    answers = tmp_path / "runs" / "states"
+    answers.mkdir(parents=True)
+
+    expert = {r["id"]: parse_answer(r["target"], list(r["labels"])).action for r in rows}
+
+    def keep(name, header):
+        lines = [json.dumps({"run_flags": ["--lora", str(lora)], "lora_sha256": file_digest(lora)} | header)]
+        lines += [json.dumps({"id": r["id"], "options": len(r["labels"]), "expert": expert[r["id"]],
+                              "chosen": expert[r["id"]], "seconds": 1.0, "text": r["target"]}) for r in rows]
+        (answers / f"{name}.jsonl").write_text("\n".join(lines) + "\n")
+
+    keep("plain", {})
+    keep("tracked", {"data": str(tmp_path / "both")})
+    page = tmp_path / "states.md"
+    command = [sys.executable, str(REPO / "eval" / "navigator.py"), "states", "--data", str(tmp_path / "next"),
+               "--adapter", f"plain={lora}", f"tracked={lora}", "--adapter-data", f"tracked={tmp_path / 'both'}",
+               "--runs-dir", str(tmp_path / "runs"), "--output", str(page)]
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    row = next(line for line in page.read_text().splitlines() if line.startswith("| tracked ("))
+    assert f"the prompts of `{tmp_path / 'both'}`" in row and "| 100.0 [" in row
+    keep("tracked", {})  # kept for --data's prompts
+    done = subprocess.run(command, capture_output=True, text=True, timeout=300)
+    assert done.returncode != 0 and "other prompts" in done.stderr
+    moved = [dict(r) for r in other]
+    moved[3]["target"] = moved[3]["target"].rsplit("Action: ", 1)[0] + "Action: " + next(
+        label for label in moved[3]["labels"] if label != expert[moved[3]["id"]])
+    with pytest.raises(SystemExit, match=f"row {moved[3]['id']}: .*another expert's action"):
+        navigator.same_states(rows, moved, tmp_path / "both")
+    with pytest.raises(SystemExit, match="other states"):
+        navigator.same_states(rows, other[1:], tmp_path / "both")
+
+
 def test_runs_mode_reports_named_runs_with_their_expert_decisions(tmp_path):
     from mapgpt_local.navigator.agreement import run_choices
 
