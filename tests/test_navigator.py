@@ -1272,7 +1272,8 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
 
     base = tiny_gguf.write_text_model(tmp_path / "tiny.gguf")
     data, trained = tmp_path / "nav-data", tmp_path / "nav-run"
-    make_demo_data(data, "--limit", "2", "--variants", "map", "--expert-thought", "short")
+    make_demo_data(data, "--limit", "2", "--variants", "map", "--expert-thought", "short",
+                   "--expert-plan", "current-and-next")
     # an explicit precision: `auto` depends on the CPU, and the record must name what ran
     assert cli("train", "--model", base, "--data", data, "--output", trained, "--steps", "2", "--batch", "2",
                "--checkpoint-every", "1", "--quiet", "--threads", "1", "--precision", "float32") == 0
@@ -1294,8 +1295,10 @@ def test_ship_navigator_writes_the_adapter_its_record_and_the_registry(tmp_path,
     assert record["train_command"] == ("mapgpt-local train --data nav-data --output nav-run --steps 2 --batch 2 "
                                        "--lr 0.0002 --rank 8 --alpha 16 --variant map --seed 0 --precision float32")
     assert record["data_command"].startswith("mapgpt-local make-data --dataset ")
-    assert record["data_command"].endswith("--variants map --holdout-scans 0 --expert-thought short --output nav-data")
+    assert record["data_command"].endswith("--variants map --holdout-scans 0 --expert-thought short "
+                                           "--expert-plan current-and-next --output nav-data")
     assert record["data"][0]["make_data_settings"]["expert_thought"] == "short"
+    assert record["data"][0]["make_data_settings"]["expert_plan"] == "current-and-next"
     history = json.loads((trained / "checkpoint" / "history.json").read_text())
     assert (record["steps"], record["samples"]) == (2, 4)
     assert record["last_loss"] == history["steps"][-1]["loss"] and record["first_loss"] == history["steps"][0]["loss"]
