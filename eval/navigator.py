@@ -49,9 +49,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from mapgpt_local.errors import MapGPTError  # noqa: E402
-from mapgpt_local.llm.base import OfferedOption, stop_label  # noqa: E402
+from mapgpt_local.llm.base import stop_label  # noqa: E402
 from mapgpt_local.navigator.agreement import named_share, run_choices, thought_labels  # noqa: E402
 from mapgpt_local.navigator.expert import next_clause  # noqa: E402
+from mapgpt_local.navigator.row_options import prompt_offered, prompt_options, row_offered  # noqa: E402,F401 (eval scripts import them from here)
 from mapgpt_local.navigator.settings import data_files, recorded_settings  # noqa: E402
 from mapgpt_local.provenance import code_version, describe  # noqa: E402
 from mapgpt_local.report import (DIFFERENCE_HEADER, DIFFERENCE_KEYS, bootstrap_interval, build_report,  # noqa: E402
@@ -151,38 +152,8 @@ def heldout_states(data: Path, variant: str, rows: int | None) -> list[dict]:
     return held[:rows] if rows else held
 
 
-def prompt_options(user: str) -> list[str]:
-    """The option texts (``A. stop``, ...) after a prompt's ``Action options (step t):``,
-    in either layout (``--options-layout list``: a Python list on that line; ``lines``:
-    one option per line to the end of the prompt)."""
-    import ast
-    import re
-
-    head = re.search(r"^Action options \(step \d+\):(.*)$", user, re.M)
-    if head is None:
-        raise ValueError("a prompt without its 'Action options (step t):' line")
-    rest = head.group(1).strip()
-    if rest.startswith("["):
-        return list(ast.literal_eval(rest))
-    return [line.strip() for line in user[head.end():].splitlines() if re.match(r"^\s*[A-Z]\. ", line)]
-
-
-def _prompt_offered(user: str) -> list[OfferedOption]:
-    """The prompt's options (in order) as a policy reads them."""
-    offered = []
-    for option in prompt_options(user):
-        label, text = (part.strip() for part in option.split(".", 1))
-        offered.append(OfferedOption(label, "stop" if text == "stop" else "move", text))
-    return offered
-
-
 def _option_labels(user: str) -> list[str]:
-    return [o.label for o in _prompt_offered(user)]
-
-
-def row_offered(row: dict) -> list[OfferedOption]:
-    """A held-out row's options, read from its user prompt."""
-    return _prompt_offered(next(m["content"] for m in row["messages"] if m["role"] == "user"))
+    return [o.label for o in prompt_offered(user)]
 
 
 def thought_figures(rows: list[dict], answers: list[dict]) -> dict[str, list[float]]:
@@ -510,6 +481,7 @@ def curve(args) -> list[str]:
                   f"runs in step order, differences against the first):", "", render_markdown(report), ""]
     weight = settings.get("decision_weight", 1.0)
     answer_only = "" if settings.get("prompt_gradient", True) else ", gradient through the answer tokens only"
+    answer_only += f", stop rows weighted {settings['stop_weight']:g}" if settings.get("stop_weight", 1.0) != 1.0 else ""
     return [cost, "", f"R2R train, {args.episodes} seeded episodes of the {len(held)} scans held out of training "
             f"({', '.join(held)}); training run `{train_dir}` ({settings['batch']} rows a step, lr {settings['lr']}, "
             f"rank {settings['rank']}, variant {settings['variant']}, decision weight {weight:g}{answer_only}).", "",

@@ -114,6 +114,7 @@ def main() -> int:
                           + (f" --decision-weight {settings['decision_weight']}"
                              if settings.get("decision_weight", 1.0) != 1.0 else "")
                           + ("" if settings.get("prompt_gradient", True) else " --no-prompt-gradient")
+                          + (f" --stop-weight {settings['stop_weight']}" if settings.get("stop_weight", 1.0) != 1.0 else "")
                           + (f" --init-adapter {settings['init_adapter']}" if settings.get("init_adapter") else "")),
         **({"init_adapter_sha256": settings["init_sha256"]} if settings.get("init_adapter") else {}),
         "data_command": " && ".join(_make_data_command(d["settings"], f.name) for d, f in zip(summaries, folders)),

@@ -884,6 +884,56 @@ def test_decision_weight_scales_the_choices_share_of_the_gradient(tiny):
     assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g1, g5))
 
 
+def test_stop_weight_weighs_the_rows_where_the_expert_stops(tiny, tmp_path):
+    """A row is a stop row when its target's letter is its prompt's stop option (the
+    expert's Thought says so in those rows only); W weighs all its answer tokens: the
+    gradient at W is (grad sum_moves + W grad sum_stops) / (T_moves + W T_stops), from
+    the gradients at 1 and 3; the losses reported stay unweighted, a batch without a
+    stop row is unchanged, and the weight is part of a run's identity."""
+    import torch
+
+    from mapgpt_local.navigator.adapter import trainable
+    from mapgpt_local.navigator.expert import STOP_OPENING
+    from mapgpt_local.navigator.loss import AnswerLoss
+    from mapgpt_local.navigator.samples import encode, load_rows
+    from mapgpt_local.navigator.settings import check_settings, settings_for
+
+    model_dir, data = tiny
+    model, engine = _load(model_dir)
+    rows = load_rows(data / "train.jsonl", "map")
+    samples = encode(rows, engine)
+    assert [s.stop for s in samples] == [STOP_OPENING in r["target"] for r in rows]
+    stops = [s for s in samples if s.stop]
+    moves = [s for s in samples if not s.stop]
+    assert stops and len(moves) >= 2
+    model, settings = _random_lora(model, model_dir, data)
+
+    def grads(batch, weight):
+        got = AnswerLoss(model, prompt_gradient=False, stop_weight=weight).batch(batch, backward=True)
+        out = [p.grad.clone() for p in trainable(model)]
+        model.zero_grad(set_to_none=True)
+        return got, out
+
+    batch = [moves[0], stops[0]]
+    got1, g1 = grads(batch, 1.0)
+    got3, g3 = grads(batch, 3.0)
+    got5, g5 = grads(batch, 5.0)
+    assert got1.loss == pytest.approx(got5.loss, rel=1e-5) and got1.tokens == got5.tokens
+    t_move, t_stop = len(moves[0].target), len(stops[0].target)
+    for a1, a3, a5 in zip(g1, g3, g5):
+        stop_sum = (a3 * (t_move + 3 * t_stop) - a1 * (t_move + t_stop)) / 2
+        move_sum = a1 * (t_move + t_stop) - stop_sum
+        assert torch.allclose(a5, (move_sum + 5 * stop_sum) / (t_move + 5 * t_stop), rtol=1e-3, atol=1e-6)
+    assert not all(torch.allclose(a, b, rtol=1e-3, atol=1e-6) for a, b in zip(g1, g5))
+    _, m1 = grads(moves[:2], 1.0)
+    _, m5 = grads(moves[:2], 5.0)
+    assert all(torch.allclose(a, b, rtol=1e-5, atol=1e-8) for a, b in zip(m1, m5))
+
+    check_settings(tmp_path / "run", settings)
+    with pytest.raises(MapGPTError, match="stop_weight"):
+        check_settings(tmp_path / "run", settings_for(data / "train.jsonl", Path(model_dir), rank=4, stop_weight=3.0))
+
+
 def test_answer_only_gradient_keeps_the_losses_and_stops_at_the_prompt(tiny, tmp_path):
     """Without the prompt's gradient the losses are the default's, and the gradient is
     the one of the answer tokens read against the prompt's cache taken as constant

@@ -65,6 +65,9 @@ def add_commands(sub) -> dict:
     tr.add_argument("--decision-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
                     help="loss weight of the tokens that make the choice (the chosen place's number, the action "
                          "letter); every other answer token weighs 1")
+    tr.add_argument("--stop-weight", type=bounded(float, 0.0, 1000.0), default=1.0, metavar="W",
+                    help="loss weight of the rows where the expert stops, every answer token of them (one row "
+                         "in seven of the captions rows; the Thought's first words tell the stop from a move)")
     tr.add_argument("--no-prompt-gradient", dest="prompt_gradient", action="store_false",
                     help="evaluate each row's prompt without gradient, so only the answer tokens carry it: "
                          "another training (the adapter is not trained through the prompt's positions), "
@@ -164,7 +167,7 @@ def cmd_train(args) -> int:
                                      seed=args.seed, steps=args.steps, batch=args.batch, lr=args.lr, warmup=args.warmup,
                                      rank=args.rank, alpha=args.alpha, precision=precision,
                                      max_rows=args.max_rows, decision_weight=args.decision_weight,
-                                     prompt_gradient=args.prompt_gradient)
+                                     prompt_gradient=args.prompt_gradient, stop_weight=args.stop_weight)
     check_settings(args.output, settings)  # a mismatch is refused before the model loads
     set_threads(args.threads)
     model, engine = hf.load_for_training(spec)

@@ -5,7 +5,9 @@ The loss is the answer tokens' cross-entropy only, and the output layer (most of
 small model's weights: Gemma 3's 262k rows) is applied only at those positions.
 Of an answer's ~80 tokens only a few make the choice (the chosen place's number and
 the action letter; the rest mostly restate the instruction): ``decision_weight``
-scales their share of the loss.
+scales their share of the loss. The expert stops in few rows (about one in seven of the
+captions rows) and the stop is told from a move by the Thought's first words, not by
+those tokens: ``stop_weight`` weighs every answer token of the rows where it stops.
 
 Without ``prompt_gradient`` each row's whole prompt is evaluated without gradient too,
 and only the answer tokens carry it: the prompt is still read through the adapter, but
@@ -44,7 +46,7 @@ class AnswerLoss:
     computed once without gradient."""
 
     def __init__(self, model, precision: str = "float32", decision_weight: float = 1.0,
-                 prompt_gradient: bool = True):
+                 prompt_gradient: bool = True, stop_weight: float = 1.0):
         import torch
 
         self.torch = torch
@@ -56,6 +58,7 @@ class AnswerLoss:
         self.precision = precision
         self.decision_weight = decision_weight
         self.prompt_gradient = prompt_gradient
+        self.stop_weight = stop_weight
         # the cache keyword was renamed in transformers 5
         self.cache_kwarg = "cache" if "cache" in inspect.signature(self.decoder.forward).parameters else "past_key_values"
 
@@ -72,7 +75,7 @@ class AnswerLoss:
         w = self.torch.ones(len(sample.target))
         if self.decision_weight != 1.0 and sample.decision:
             w[list(sample.decision)] = self.decision_weight
-        return w
+        return w * self.stop_weight if sample.stop else w
 
     def _read_without_gradient(self, ids: list[int], cache=None):
         """The decoder's cache after reading ``ids`` (past ``cache``, when given),

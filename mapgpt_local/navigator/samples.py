@@ -11,6 +11,7 @@ from pathlib import Path
 
 from ..errors import MapGPTError
 from .make_data import read_rows
+from .row_options import row_offered
 from .settings import TrainSettings, data_files
 
 @dataclass(frozen=True)
@@ -20,6 +21,7 @@ class Sample:
     target: tuple[int, ...]
     decision: tuple[int, ...] = ()  # indices into target of the choice's tokens
     action: tuple[int, ...] = ()  # indices into target of the action letter's tokens
+    stop: bool = False  # the target's action is the prompt's stop option
 
 
 def load_rows(path: Path, variant: str, max_rows: int | None = None) -> list[dict]:
@@ -100,7 +102,8 @@ def encode(rows: list[dict], engine) -> list[Sample]:
         if not action:
             raise MapGPTError(f"row {row['id']}: no token of its target holds the action letter")
         decision = tuple(sorted(set(tokens_in(answer["offset_mapping"], places)) | set(action)))
-        samples.append(Sample(row["id"], tuple(prompt), tuple(answer["input_ids"]) + (end,), decision, action))
+        stop = any(o.kind == "stop" and o.label == row["target"][slice(*letter)] for o in row_offered(row))
+        samples.append(Sample(row["id"], tuple(prompt), tuple(answer["input_ids"]) + (end,), decision, action, stop))
     return samples
 
 

@@ -34,6 +34,7 @@ class TrainSettings:
     max_rows: int | None = None
     decision_weight: float = 1.0  # the loss weight of the choice's tokens (decision_spans), the rest 1
     prompt_gradient: bool = True  # False: only the answer tokens carry the gradient (loss.AnswerLoss)
+    stop_weight: float = 1.0  # the loss weight of the rows where the expert stops (their every answer token)
     init_adapter: str | None = None  # the LoRA the training starts from (a peft folder or a LoRA GGUF), else peft's init
     init_sha256: str | None = None
 

@@ -47,7 +47,8 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     if start is not None:
         load_initial_lora(model, start, settings.init_adapter)
     optimizer = torch.optim.AdamW(trainable(model), lr=settings.lr, weight_decay=0.0)
-    loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight, settings.prompt_gradient)
+    loss_fn = AnswerLoss(model, settings.precision, settings.decision_weight, settings.prompt_gradient,
+                         settings.stop_weight)
     step, history = 0, History()
     if resumed is not None:
         state, history = resumed
