@@ -35,6 +35,21 @@ def code_version() -> dict:
     return {"version": __version__, "commit": commit, "dirty": bool(changes) if changes is not None else None}
 
 
+def library_versions(names: tuple[str, ...]) -> dict:
+    """The installed version of each distribution (None where it is not installed):
+    a training's floats depend on them, so the same command on another torch can end
+    with another adapter."""
+    from importlib import metadata
+
+    versions = {}
+    for name in names:
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
 def describe(code: dict | None) -> str:
     """``0aca0f0c1b2d`` or ``0aca0f0c1b2d+changes``; ``unknown`` when not recorded."""
     if not code or not code.get("commit"):

@@ -1034,6 +1034,9 @@ def test_training_lowers_the_loss_on_a_fixed_batch(tiny, tmp_path):
 
     assert meta["settings"]["precision"] == choose_precision("auto", cpu_flags())[0]
     assert [p["piece"] for p in meta["pieces_code"]] == [1] and meta["pieces_code"][0]["from_step"] == 0
+    from importlib import metadata
+
+    assert meta["pieces_code"][0]["libraries"] == {name: metadata.version(name) for name in ("torch", "transformers", "peft")}
     assert _train(model_dir, data, out, "--steps", "12", "--max-rows", "3") == 2  # other settings: refused
 
 

@@ -32,10 +32,11 @@ def train(settings: TrainSettings, model, engine, output: Path, *, heldout: Path
     import torch
     from tqdm import tqdm
 
-    from ..provenance import record_code
+    from ..provenance import library_versions, record_code
 
     check_settings(output, settings)
     code = record_code(output)  # now: the checkout may move on while a piece runs for hours
+    code["libraries"] = library_versions(("torch", "transformers", "peft"))
     samples = encode(training_rows(settings), engine)
     val = encode(load_rows(heldout, settings.variant)[:val_rows], engine) if heldout else []
     resumed = read_checkpoint(output)
